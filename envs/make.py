@@ -1,0 +1,77 @@
+"""``make_env``: any registered ManiSkill3 env id as a TorchRL env (DESIGN section 3)."""
+from __future__ import annotations
+
+import functools
+
+import torch
+from torchrl.envs import EnvBase, ParallelEnv
+
+from gm_rl.envs.maniskill_env import ManiSkillEnv, lookup_env_spec
+from gm_rl.envs.rigs import check_image_size, check_rig
+
+
+def make_env(
+    env_id: str,
+    *,
+    num_envs: int = 1,
+    cameras: str = "three_view",
+    image_size=128,
+    sim_backend: str = "cpu",
+    render_backend: str | None = None,
+    control_mode: str = "pd_ee_delta_pose",
+    seed: int | None = None,
+    memory=None,
+    **maniskill_kwargs,
+) -> EnvBase:
+    """Build ManiSkill3 task ``env_id`` as a TorchRL env with batch size ``[num_envs]``.
+
+    Args:
+        env_id: any id registered with ManiSkill (built-in, ``GM-`` tasks, third-party suites).
+        num_envs: parallel sub-environments. On the CPU sim each lives in its own worker process
+            (a TorchRL ``ParallelEnv``; ManiSkill's CPU sim holds one scene per process); on the GPU
+            sim (``sim_backend="gpu"``) they are batched inside one ManiSkill scene.
+        cameras: camera rig, ``"single"``, ``"two_view"`` or ``"three_view"`` (see ``gm_rl.envs.rigs``).
+        image_size: int or (height, width) of every view.
+        sim_backend: ``"cpu"`` or ``"gpu"`` (ManiSkill's physx CUDA sim).
+        render_backend: ``"cpu"`` (Vulkan lavapipe) or ``"gpu"``; default ``"gpu"`` iff CUDA is present.
+        control_mode: ManiSkill controller; ``pd_ee_delta_pose`` by default, with the rotation sign
+            corrected in ``gm_rl.envs.controller``.
+        seed: seeds the first reset (and the frame-local segmentation relabelling); the same seed
+            gives the same initial state.
+        memory: a memory config (``gm_rl.config``) to carry the Gaussian memory as env state.
+        **maniskill_kwargs: passed to the ManiSkill task (``reward_mode``, ``max_episode_steps``,
+            task options such as ``num_subtasks``).
+
+    Returns:
+        a TorchRL ``EnvBase`` whose tensordicts hold the keys listed in ``ManiSkillEnv``.
+    """
+    lookup_env_spec(env_id)
+    check_rig(cameras)
+    check_image_size(image_size)
+    if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if sim_backend not in ("cpu", "gpu", "physx_cpu", "physx_cuda", "cuda"):
+        raise ValueError(f"sim_backend must be 'cpu' or 'gpu', got {sim_backend!r}")
+    gpu_sim = sim_backend in ("gpu", "physx_cuda", "cuda")
+    if gpu_sim and not torch.cuda.is_available():
+        raise RuntimeError("sim_backend='gpu' needs CUDA, and torch.cuda.is_available() is False here")
+    if memory is not None:
+        raise NotImplementedError(
+            "make_env(memory=...) is not built yet: the Gaussian memory state arrives with the memory issue"
+        )
+    build = functools.partial(
+        ManiSkillEnv,
+        env_id,
+        cameras=cameras,
+        image_size=image_size,
+        sim_backend=sim_backend,
+        render_backend=render_backend,
+        control_mode=control_mode,
+        **maniskill_kwargs,
+    )
+    if gpu_sim or num_envs == 1:
+        return build(num_envs=num_envs, seed=seed)
+    env = ParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
+    if seed is not None:
+        env.set_seed(seed)
+    return env

@@ -1,0 +1,1 @@
+"""The project's memory-dependent ``GM-`` tasks, one file per task; importing registers them."""

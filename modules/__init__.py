@@ -1,0 +1,1 @@
+"""TensorDictModules of the GaussMemory policy (import name ``gm_rl.modules``)."""
