@@ -42,7 +42,12 @@ def check_rig(cameras: str) -> tuple[str, ...]:
 
 def check_image_size(image_size) -> tuple[int, int]:
     """Normalise ``image_size`` (int or (height, width)) to (height, width) of positive ints."""
-    hw = (image_size, image_size) if isinstance(image_size, (int, np.integer)) else tuple(image_size)
+    if isinstance(image_size, (int, np.integer)):
+        hw = (image_size, image_size)
+    elif isinstance(image_size, (tuple, list)):
+        hw = tuple(image_size)
+    else:
+        hw = ()
     if len(hw) != 2 or not all(isinstance(s, (int, np.integer)) and not isinstance(s, bool) for s in hw):
         raise ValueError(f"image_size must be a positive int or a (height, width) pair of ints, got {image_size!r}")
     if min(hw) <= 0:
