@@ -4,6 +4,7 @@ from __future__ import annotations
 import functools
 
 import torch
+from tensordict import LazyStackedTensorDict, TensorDictBase
 from torchrl.envs import EnvBase, ParallelEnv
 
 from gm_rl.envs.maniskill_env import ManiSkillEnv, lookup_env_spec
@@ -71,7 +72,39 @@ def make_env(
     )
     if gpu_sim or num_envs == 1:
         return build(num_envs=num_envs, seed=seed)
-    env = ParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
+    env = DenseParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def _densify(td: TensorDictBase) -> TensorDictBase:
+    """Replace, in place, lazily stacked sub-tensordicts of ``td`` by dense ones (recursively)."""
+    for key in list(td.keys()):
+        value = td.get(key)
+        if isinstance(value, LazyStackedTensorDict):
+            td.set(key, value.contiguous())
+        elif isinstance(value, TensorDictBase):
+            _densify(value)
+    return td
+
+
+class DenseParallelEnv(ParallelEnv):
+    """``ParallelEnv`` whose outputs keep nested sub-tensordicts dense.
+
+    torchrl 0.15 merges the workers' non-tensor entries (here ``("task","instruction")``) into the
+    step output as a lazy stack, which turns the enclosing ``"task"`` sub-tensordict into a
+    ``LazyStackedTensorDict`` in steps but not in resets; ``step_mdp`` then fails with
+    "'TensorDict' object has no attribute 'stack_dim'". Densifying after each call keeps the
+    structure the same in both.
+    """
+
+    def _step(self, tensordict):
+        return _densify(super()._step(tensordict))
+
+    def _reset(self, tensordict, **kwargs):
+        return _densify(super()._reset(tensordict, **kwargs))
+
+    def step_and_maybe_reset(self, tensordict):
+        tensordict, tensordict_ = super().step_and_maybe_reset(tensordict)
+        return _densify(tensordict), _densify(tensordict_)
