@@ -1,0 +1,63 @@
+"""The Temporal Gaussian Scene Memory: state (a fixed-capacity TensorDict) and its tensor ops.
+
+See :mod:`gm_rl.memory.state` for the keys and :mod:`gm_rl.memory.ops` for the operations.
+"""
+from .ops import (
+    cap,
+    cov_vec6,
+    covariance,
+    gather_objects,
+    insert,
+    match_evidence,
+    num_live,
+    object_centroid_of_slots,
+    object_groups,
+    prune,
+    quat_to_rotmat,
+    reset_slots,
+    soft_aggregate,
+    soft_displacement,
+    update_existence,
+    update_positions,
+)
+from .state import (
+    ATTRIBUTE_KEYS,
+    LABEL_KEYS,
+    METADATA_KEYS,
+    MemoryCheckError,
+    MemorySpec,
+    check_memory,
+    empty_memory,
+    empty_slot_values,
+    memory_keys,
+    memory_specs,
+)
+
+__all__ = [
+    "MemorySpec",
+    "MemoryCheckError",
+    "ATTRIBUTE_KEYS",
+    "METADATA_KEYS",
+    "LABEL_KEYS",
+    "memory_keys",
+    "empty_memory",
+    "empty_slot_values",
+    "memory_specs",
+    "check_memory",
+    "quat_to_rotmat",
+    "covariance",
+    "cov_vec6",
+    "num_live",
+    "reset_slots",
+    "insert",
+    "update_positions",
+    "update_existence",
+    "prune",
+    "cap",
+    "object_groups",
+    "gather_objects",
+    "object_centroid_of_slots",
+    "match_evidence",
+    "soft_aggregate",
+    "soft_displacement",
+]
