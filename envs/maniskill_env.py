@@ -24,6 +24,7 @@ sub-task whose completion event is the first step of success.
 """
 from __future__ import annotations
 
+import contextlib
 import difflib
 import re
 
@@ -91,6 +92,22 @@ def task_description(task_cls: type, env_id: str) -> str:
         text = " ".join(match.group(1).split())
         return text.split(". ")[0].rstrip(".") + "."
     return f"Solve {env_id}."
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """Run torch CPU ops on one thread inside the block.
+
+    Observation post-processing is a handful of element-wise ops on ~50k-element tensors; with two
+    OpenMP threads they stall badly when the renderer's (lavapipe) threads or sibling env workers
+    hold the cores (measured here: 2 ms ops taking 200 ms on a loaded 2-core machine).
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 class ManiSkillEnv(EnvBase):
@@ -205,6 +222,10 @@ class ManiSkillEnv(EnvBase):
 
     def _observe(self, obs: dict, info: dict) -> TensorDict:
         """ManiSkill obs/info (leading dim num_envs) -> TensorDict with this env's batch size."""
+        with single_threaded():
+            return self._observe_unthreaded(obs, info)
+
+    def _observe_unthreaded(self, obs: dict, info: dict) -> TensorDict:
         env = self._env.unwrapped
         data, params = obs["sensor_data"], obs["sensor_param"]
         raw_seg = self._stack_views(data, "segmentation")[..., 0]

@@ -66,12 +66,15 @@ def frame_local_segmentation(privileged: torch.Tensor, generator: torch.Generato
     one segment) numbered 1..S_i in a random order drawn from ``generator``. The numbering is
     shared by the V views of one frame, so a segment is the same object in every view.
     """
-    out = torch.zeros_like(privileged)
+    # Ids are a small dense range, so a bincount + lookup table replaces torch.unique (a sort,
+    # ~100x slower, and pathologically slow under CPU contention with the renderer's threads).
+    shifted = privileged - PRIVILEGED_ROBOT  # robot -> 0, background -> 1, objects -> 2..K+1
+    num_ids = int(shifted.max()) + 1 if shifted.numel() else 1
+    out = torch.empty_like(privileged)
     for i in range(privileged.shape[0]):
-        ids, inverse = torch.unique(privileged[i], return_inverse=True)
-        foreground = ids != BACKGROUND
-        num = int(foreground.sum())
-        new_ids = torch.zeros_like(ids)
-        new_ids[foreground] = torch.randperm(num, generator=generator) + 1
-        out[i] = new_ids[inverse]
+        present = torch.bincount(shifted[i].flatten(), minlength=num_ids) > 0
+        present[BACKGROUND - PRIVILEGED_ROBOT] = False
+        lut = torch.zeros(num_ids, dtype=torch.int64)
+        lut[present] = torch.randperm(int(present.sum()), generator=generator) + 1
+        out[i] = lut[shifted[i]]
     return out
