@@ -20,7 +20,9 @@ Keys written (B = batch dims, V views in rig order, K task objects):
 
 Tasks may define ``gm_task_state(info) -> dict`` (keys ``instruction`` list[str], ``subtask``,
 ``subtask_done``, ``num_subtasks`` tensors [n]) to fill the ``task`` keys; other tasks get one
-sub-task whose completion event is the first step of success.
+sub-task whose completion event is the first step of success. Tasks may also define
+``gm_privileged_state() -> dict[str, Tensor [n, ...]]``, merged under ``("privileged", ...)``
+(see ``gm_rl.envs.tasks.base.GMTaskEnv``).
 """
 from __future__ import annotations
 
@@ -266,6 +268,9 @@ class ManiSkillEnv(EnvBase):
             batch_size=[n],
             device=dev,
         )
+        if hasattr(env, "gm_privileged_state"):
+            extra = {k: v.reshape(n, *v.shape[1:]).to(dev) for k, v in env.gm_privileged_state().items()}
+            td.get("privileged").update(extra)
         td = self._batch(td)
         instructions = task["instruction"]
         if self._squeeze:
