@@ -73,6 +73,7 @@ def make_env(
     if gpu_sim or num_envs == 1:
         return build(num_envs=num_envs, seed=seed)
     env = DenseParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
+    env.env_id = env_id
     if seed is not None:
         env.set_seed(seed)
     return env

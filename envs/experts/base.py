@@ -41,11 +41,7 @@ class ScriptedExpert(TensorDictModuleBase):
 
 def make_expert(env) -> ScriptedExpert:
     """The scripted expert of ``env``'s task (a GM- env built by ``make_env``)."""
-    env_id = getattr(env, "env_id", None)
-    if env_id is None:  # ParallelEnv / TransformedEnv: ask the wrapped env's metadata
-        env_id = getattr(getattr(env, "base_env", None), "env_id", None)
-    if env_id is None and hasattr(env, "_dummy_env_str"):
-        env_id = None
+    env_id = getattr(env, "env_id", None) or getattr(getattr(env, "base_env", None), "env_id", None)
     if env_id not in EXPERTS:
         raise KeyError(f"no scripted expert for env id {env_id!r}; experts exist for {sorted(EXPERTS)}")
     return EXPERTS[env_id]()
