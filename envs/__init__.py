@@ -18,8 +18,9 @@ if (
 import mani_skill.envs  # noqa: E402,F401  (registers ManiSkill's built-in tasks)
 
 from gm_rl.envs import tasks  # noqa: E402,F401  (registers the GM- tasks)
+from gm_rl.envs.experts import make_expert  # noqa: E402
 from gm_rl.envs.make import make_env  # noqa: E402
 from gm_rl.envs.maniskill_env import ManiSkillEnv  # noqa: E402
 from gm_rl.envs.rigs import RIGS  # noqa: E402
 
-__all__ = ["make_env", "ManiSkillEnv", "RIGS"]
+__all__ = ["make_env", "make_expert", "ManiSkillEnv", "RIGS"]

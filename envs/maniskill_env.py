@@ -159,7 +159,7 @@ class ManiSkillEnv(EnvBase):
         kwargs.update(maniskill_kwargs)
         kwargs.update(
             num_envs=num_envs,
-            obs_mode=OBS_MODE,
+            obs_mode=OBS_MODE if check_rig(cameras) else "state_dict",
             control_mode=control_mode,
             sim_backend=sim_backend,
             render_backend=render_backend,
@@ -229,9 +229,6 @@ class ManiSkillEnv(EnvBase):
 
     def _observe_unthreaded(self, obs: dict, info: dict) -> TensorDict:
         env = self._env.unwrapped
-        data, params = obs["sensor_data"], obs["sensor_param"]
-        raw_seg = self._stack_views(data, "segmentation")[..., 0]
-        privileged_seg = privileged_segmentation(raw_seg.cpu(), self._lut)
         success = torch.as_tensor(info.get("success", torch.zeros(self.num_envs, dtype=torch.bool))).cpu()
         task = self._task_state(info, success)
         self._prev_success = success.to(self.device)
@@ -245,14 +242,7 @@ class ManiSkillEnv(EnvBase):
         dev = self.device
         td = TensorDict(
             {
-                "obs": {
-                    "rgb": self._stack_views(data, "rgb"),
-                    "depth": depth_to_metres(self._stack_views(data, "depth")),
-                    "segmentation": frame_local_segmentation(privileged_seg, self._generator).to(dev),
-                    "intrinsics": self._stack_views(params, "intrinsic_cv").float(),
-                    "cam2world": cam2world_from_extrinsic(self._stack_views(params, "extrinsic_cv").float()),
-                    "proprio": torch.cat(proprio, -1),
-                },
+                "obs": {"proprio": torch.cat(proprio, -1)},
                 "task": {
                     "subtask": task["subtask"].reshape(n, 1).to(dev),
                     "subtask_done": task["subtask_done"].reshape(n, 1).to(dev),
@@ -261,13 +251,14 @@ class ManiSkillEnv(EnvBase):
                 "privileged": {
                     "object_pose": object_pose.to(dev),
                     "object_id": self._object_ids.expand(n, -1).to(dev),
-                    "segmentation": privileged_seg.to(dev),
                 },
                 "success": success.reshape(n, 1).to(dev),
             },
             batch_size=[n],
             device=dev,
         )
+        if self.camera_uids:
+            self._add_views(td, obs)
         if hasattr(env, "gm_privileged_state"):
             extra = {k: v.reshape(n, *v.shape[1:]).to(dev) for k, v in env.gm_privileged_state().items()}
             td.get("privileged").update(extra)
@@ -278,6 +269,23 @@ class ManiSkillEnv(EnvBase):
         else:
             td.set(("task", "instruction"), NonTensorStack.from_list(list(instructions)))
         return td
+
+    def _add_views(self, td: TensorDict, obs: dict) -> None:
+        """Write the per-view keys (rgb, depth, segmentations, cameras) of ManiSkill ``obs`` into ``td``."""
+        data, params = obs["sensor_data"], obs["sensor_param"]
+        raw_seg = self._stack_views(data, "segmentation")[..., 0]
+        privileged_seg = privileged_segmentation(raw_seg.cpu(), self._lut)
+        dev = self.device
+        td.get("obs").update(
+            {
+                "rgb": self._stack_views(data, "rgb"),
+                "depth": depth_to_metres(self._stack_views(data, "depth")),
+                "segmentation": frame_local_segmentation(privileged_seg, self._generator).to(dev),
+                "intrinsics": self._stack_views(params, "intrinsic_cv").float(),
+                "cam2world": cam2world_from_extrinsic(self._stack_views(params, "extrinsic_cv").float()),
+            }
+        )
+        td.set(("privileged", "segmentation"), privileged_seg.to(dev))
 
     def _make_specs(self, td: TensorDict) -> None:
         batch = self.batch_size

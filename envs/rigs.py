@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 RIGS: dict[str, tuple[str, ...]] = {
+    "none": (),  # no rendering: proprio, task and privileged keys only (experts, state-based work)
     "single": ("front",),
     "two_view": ("front", "lateral"),
     "three_view": ("front", "lateral", "overhead"),
@@ -127,6 +128,8 @@ def rig_camera_configs(task_configs, cameras: str, image_size) -> list:
     from mani_skill.utils import sapien_utils
 
     roles = check_rig(cameras)
+    if not roles:
+        return []
     height, width = check_image_size(image_size)
     base = _front_camera(task_configs)
     if base is None:
@@ -192,5 +195,7 @@ def rigged_task_class(task_cls: type, cameras: str, image_size) -> type:
 
 def rig_camera_uids(env) -> tuple[str, ...]:
     """The sensor uids of a rigged ManiSkill env, in rig order."""
+    if not getattr(type(env), "gm_rig", None) or not RIGS[type(env).gm_rig]:
+        return ()
     configs = type(env)._default_sensor_configs.fget(env)
     return tuple(cfg.uid for cfg in configs)

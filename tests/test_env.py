@@ -197,3 +197,12 @@ def _force(td, action):
     out = td.clone()
     out._tensordict["action"] = action  # bypass the batch-size check of TensorDict.set
     return out
+
+
+def test_no_camera_rig_is_state_only_and_fast_to_build():
+    env = make_env("PickCube-v1", cameras="none", seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    assert ("obs", "rgb") not in td.keys(True) and ("obs", "proprio") in td.keys(True)
+    assert td["privileged", "object_pose"].shape == (1, 1, 7)
+    env.close()

@@ -9,3 +9,5 @@ from __future__ import annotations
 from gm_rl.envs.experts.base import EXPERTS, ScriptedExpert, make_expert, register_expert
 
 __all__ = ["EXPERTS", "ScriptedExpert", "make_expert", "register_expert"]
+
+from gm_rl.envs.experts import hidden_bin, put_back, sequence  # noqa: E402,F401  (register experts)
