@@ -56,10 +56,6 @@ def make_env(
     gpu_sim = sim_backend in ("gpu", "physx_cuda", "cuda")
     if gpu_sim and not torch.cuda.is_available():
         raise RuntimeError("sim_backend='gpu' needs CUDA, and torch.cuda.is_available() is False here")
-    if memory is not None:
-        raise NotImplementedError(
-            "make_env(memory=...) is not built yet: the Gaussian memory state arrives with the memory issue"
-        )
     build = functools.partial(
         ManiSkillEnv,
         env_id,
@@ -71,12 +67,33 @@ def make_env(
         **maniskill_kwargs,
     )
     if gpu_sim or num_envs == 1:
-        return build(num_envs=num_envs, seed=seed)
-    env = DenseParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
-    env.env_id = env_id
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+        env = build(num_envs=num_envs, seed=seed)
+    else:
+        env = DenseParallelEnv(num_envs, functools.partial(build, squeeze_batch=True), mp_start_method="spawn")
+        env.env_id = env_id
+        if seed is not None:
+            env.set_seed(seed)
+    return env if memory is None else with_memory(env, memory)
+
+
+def with_memory(env: EnvBase, memory) -> EnvBase:
+    """``env`` carrying the Gaussian memory as state: a ``StepCounter`` (the memory's clock t) and a
+    ``TensorDictPrimer`` of empty ``("memory", ...)`` entries, reset per env on (partial) reset.
+
+    ``memory`` is a ``gm_rl.config.MemoryConfig`` or a full ``Config``.
+    """
+    from torchrl.envs import Compose, StepCounter, TransformedEnv
+
+    from gm_rl.config import Config, MemoryConfig
+    from gm_rl.modules.gaussian_memory import memory_primer
+
+    if isinstance(memory, MemoryConfig):
+        memory = Config(memory=memory)
+    if not isinstance(memory, Config):
+        raise TypeError(f"memory must be a gm_rl.config.MemoryConfig or Config, got {type(memory).__name__}")
+    out = TransformedEnv(env, Compose(StepCounter(), memory_primer(memory)))
+    out.env_id = getattr(env, "env_id", None)
+    return out
 
 
 def _densify(td: TensorDictBase) -> TensorDictBase:

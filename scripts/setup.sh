@@ -46,6 +46,10 @@ else
   log "not a Debian system: install a Vulkan driver yourself (Mesa >= $MIN_MESA lavapipe on CPU)"
 fi
 
+# One installer at a time: concurrent callers (parallel test runs, several shells) wait here.
+mkdir -p .venv
+exec 9>.venv/.gm-setup-lock
+flock 9
 STAMP_FILE=.venv/.gm-setup-stamp
 STAMP="$(cat setup.cfg pyproject.toml requirements/constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)"
 if [ -x .venv/bin/python ] && [ "$(cat "$STAMP_FILE" 2>/dev/null)" = "$STAMP" ]; then

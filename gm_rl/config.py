@@ -1,0 +1,108 @@
+"""Dataclass configs with two presets: ``"tiny"`` (CPU default) and ``"paper"`` (the paper's sizes).
+
+Paper sizes (section "Implementation"): M = 8192 live Gaussians, N_o ~ 20 object tokens, K = 64
+readout queries, L = 6 UMA layers, d = 768, memory cap 32768, MLP_eta 2 x 256 (ReLU).
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, fields, is_dataclass
+
+from gm_rl.memory.state import MemorySpec
+
+
+@dataclass
+class MemoryConfig:
+    """The Gaussian memory: what ``make_env(..., memory=cfg)`` takes."""
+
+    capacity: int = 4096  # N: fixed number of slots (the cap)
+    feature_dim: int = 16  # F: width of h_i
+    workspace_low: tuple = (-0.7, -0.6, -0.05)  # metres, world frame: PE_3D normalisation box
+    workspace_high: tuple = (0.5, 0.6, 0.75)
+    pe_bands: int = 6  # PE_3D Fourier bands
+    t_max: int = 600  # T_max of PE_T: the longest episode (steps)
+    time_bands: int = 8  # N_T
+    existence_threshold: float = 0.1  # theta_e: prune below
+    init_existence: float = 0.9  # existence of freshly inserted Gaussians
+    visibility_aware: bool = False  # decay existence only where a slot is observable (DESIGN section 5)
+    fixed_eta: float | None = None  # passive memory ablation: a constant gate instead of MLP_eta
+    literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
+    insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
+    match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
+    label: bool = True  # carry ground-truth body labels for losses and metrics
+
+    def spec(self) -> MemorySpec:
+        return MemorySpec(capacity=self.capacity, feature_dim=self.feature_dim, label=self.label)
+
+
+@dataclass
+class EncoderConfig:
+    """Pixel-aligned FF-3DGS substitute (DESIGN section 5)."""
+
+    live_gaussians: int = 1024  # M
+    max_objects: int = 12  # N_o: token budget (segments beyond it are dropped, largest kept)
+    hidden: int = 32  # CNN width
+    max_depth_residual: float = 0.02  # metres, bound of the learned depth correction
+    grouping: str = "segmentation"  # or "cluster" (no simulator segmentation)
+    cluster_iters: int = 5
+    frozen: bool = False
+
+
+@dataclass
+class UMAConfig:
+    dim: int = 64  # d
+    heads: int = 4  # H
+    layers: int = 2  # L
+    num_read: int = 8  # K readout queries
+    ffn_mult: int = 2
+    eta_hidden: int = 64  # MLP_eta hidden width (2 layers, ReLU)
+    text_dim: int = 384  # TextEnc output (MiniLM)
+    llm_dim: int = 64  # d_LLM of Z_mem
+
+
+@dataclass
+class Config:
+    name: str = "tiny"
+    memory: MemoryConfig = field(default_factory=MemoryConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    uma: UMAConfig = field(default_factory=UMAConfig)
+
+    def replace(self, **overrides) -> "Config":
+        """A copy with dotted overrides, e.g. ``cfg.replace(**{"memory.capacity": 2048})``."""
+        out = copy.deepcopy(self)
+        for dotted, value in overrides.items():
+            target, *path = dotted.split(".")
+            obj = out
+            for part in [target, *path][:-1]:
+                obj = getattr(obj, part)
+            last = [target, *path][-1]
+            if not hasattr(obj, last):
+                raise KeyError(f"unknown config field {dotted!r}")
+            setattr(obj, last, value)
+        return out
+
+
+def _paper() -> Config:
+    return Config(
+        name="paper",
+        memory=MemoryConfig(capacity=32768, feature_dim=32, t_max=1000, time_bands=10),
+        encoder=EncoderConfig(live_gaussians=8192, max_objects=20, hidden=64),
+        uma=UMAConfig(dim=768, heads=12, layers=6, num_read=64, ffn_mult=4, eta_hidden=256, llm_dim=4096),
+    )
+
+
+PRESETS = {"tiny": Config, "paper": _paper}
+
+
+def get_config(name: str = "tiny") -> Config:
+    """A fresh config of preset ``name`` (``"tiny"`` or ``"paper"``)."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown config preset {name!r}; expected one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def as_dict(cfg) -> dict:
+    """Nested plain dict of a config (for logging)."""
+    if is_dataclass(cfg):
+        return {f.name: as_dict(getattr(cfg, f.name)) for f in fields(cfg)}
+    return cfg

@@ -1,0 +1,145 @@
+"""``GaussianMemory``: read + write of the 3D Gaussian scene memory as one TensorDictModule.
+
+The memory is the policy's recurrent state, kept in the env's tensordict like ``LSTMModule``'s
+hidden state (DESIGN section 5): this module reads ``("memory", ...)`` and writes the updated
+memory to ``("next", "memory", ...)``; ``make_tensordict_primer()`` registers the keys with the env
+(empty at reset), so ``step_mdp`` carries them from step to step.
+
+Keys (batch dims [B]; one batch dim, as in a rollout step):
+- reads ``("live", ...)``, ``("objects", ...)`` (from ``GaussianEncoder``), ``("memory", ...)``,
+  ``("uma", "read_queries")`` [B,K,d], ``"step_count"`` [B,1] (TorchRL ``StepCounter``),
+  ``("task", "subtask")`` [B,1]; optionally ``"write_memory"`` [B,1] bool (default: write every
+  step) and, for the visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
+- writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
+  ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
+  ``("next", "memory", ...)``.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from torchrl.data import Composite
+from torchrl.envs import TensorDictPrimer
+
+from gm_rl.config import Config
+from gm_rl.encodings import pe_time
+from gm_rl.memory.ops import object_centroid_of_slots
+from gm_rl.memory.state import empty_slot_values, memory_keys, memory_specs
+from gm_rl.modules.gaussian_tokens import GaussianTokenizer, pool_objects
+from gm_rl.modules.memory_writer import MemoryWriter, visible_slots
+from gm_rl.modules.uma import UnifiedMemoryAttention
+
+IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
+
+
+def memory_primer(cfg: Config) -> TensorDictPrimer:
+    """A ``TensorDictPrimer`` holding an empty memory of ``cfg.memory`` under ``("memory", ...)``."""
+    spec = cfg.memory.spec()
+    leaves = memory_specs(spec, ())
+    defaults = {}
+    for key, value in empty_slot_values(spec).items():
+        scalar = torch.as_tensor(value).flatten()[0].item()  # every free-slot value is constant per key,
+        defaults[("memory", *((key,) if isinstance(key, str) else key))] = float(scalar)  # except quat (see tokens)
+    return TensorDictPrimer(Composite(memory=leaves), default_value=defaults, expand_specs=True)
+
+
+class ReadQueries(TensorDictModuleBase):
+    """q_k^read = q_k^learn + Proj_L(TextEnc(L)) + Proj_tau(PE_T(tau))  (eq. read_query).
+
+    Reads ``("task","text_embedding")`` [B, text_dim] and ``("task","subtask")`` [B, 1]; writes
+    ``("uma","read_queries")`` [B, K, d].
+    """
+
+    in_keys = [("task", "text_embedding"), ("task", "subtask")]
+    out_keys = [("uma", "read_queries")]
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        d, mem = cfg.uma.dim, cfg.memory
+        self.mem = mem
+        self.learned = nn.Parameter(torch.randn(cfg.uma.num_read, d) * 0.02)
+        self.proj_text = nn.Linear(cfg.uma.text_dim, d)
+        self.proj_tau = nn.Linear(2 * mem.time_bands, d)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        text = tensordict.get(("task", "text_embedding"))
+        tau = tensordict.get(("task", "subtask")).squeeze(-1)
+        tau_encoding = pe_time(tau, 2 * self.mem.time_bands, self.mem.t_max).to(text.dtype)
+        queries = self.learned + (self.proj_text(text) + self.proj_tau(tau_encoding)).unsqueeze(-2)
+        tensordict.set(("uma", "read_queries"), queries)
+        return tensordict
+
+
+class GaussianMemory(TensorDictModuleBase):
+    """Tokenize live and memory Gaussians, run UMA, and write the memory (see module docstring)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        d, mem = cfg.uma.dim, cfg.memory
+        time_dim = 2 * mem.time_bands
+        self.tokenizer = GaussianTokenizer(mem, d)
+        self.uma = UnifiedMemoryAttention(
+            d, cfg.uma.heads, cfg.uma.layers, cfg.uma.ffn_mult, time_dim, cfg.uma.llm_dim, mem.match_sigma
+        )
+        self.writer = MemoryWriter(mem, d, time_dim, cfg.uma.eta_hidden)
+        spec = mem.spec()
+        self.mem_keys = [("memory", *((k,) if isinstance(k, str) else k)) for k in memory_keys(spec)]
+        live = [("live", k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature", "valid", "group")]
+        objects = [("objects", k) for k in ("centroid", "mask")]
+        self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", ("task", "subtask")]
+        self.out_keys = [("uma", k) for k in ("z_mem", "match", "eta", "p_new", "inserted", "pruned")] + [
+            ("next", *k) for k in self.mem_keys
+        ]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The env transform that makes ``("memory", ...)`` part of the env state (empty at reset)."""
+        return memory_primer(self.cfg)
+
+    def memory_tokens(self, memory: TensorDictBase, t: torch.Tensor):
+        """Tokens [B,N,d] and PE_T^rel features [B,N,2N_T] of the memory at step ``t`` [B]."""
+        valid = memory.get("valid")
+        quat = torch.where(valid.unsqueeze(-1), memory.get("quat"), memory.get("quat").new_tensor(IDENTITY_QUAT))
+        time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
+        tokens = self.tokenizer(
+            memory.get("mean"), memory.get("log_scale"), quat, memory.get("opacity"), memory.get("feature"), time_features
+        )
+        return tokens, time_features
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"GaussianMemory expects one batch dim [B], got batch size {tuple(tensordict.batch_size)}")
+        live = tensordict.get("live")
+        memory = tensordict.get("memory")
+        t = tensordict.get("step_count").reshape(-1).long()
+        subtask = tensordict.get(("task", "subtask")).reshape(-1).long()
+        n_o = self.cfg.encoder.max_objects
+        obs_mask = tensordict.get(("objects", "mask"))
+        centroid = tensordict.get(("objects", "centroid"))
+
+        live_tokens = self.tokenizer(live.get("mean"), live.get("log_scale"), live.get("quat"), live.get("opacity"), live.get("feature"))
+        q_obs = pool_objects(live_tokens, live.get("group"), n_o) + self.tokenizer.pos_encoding(centroid)
+        mem_tokens, time_features = self.memory_tokens(memory, t)
+        out = self.uma(
+            q_obs, obs_mask, tensordict.get(("uma", "read_queries")), mem_tokens, memory.get("valid"),
+            time_features, memory.get("existence"), centroid, object_centroid_of_slots(memory),
+        )
+        write = tensordict.get("write_memory", None)
+        write = torch.ones_like(t, dtype=torch.bool) if write is None else write.reshape(-1).bool()
+        visible = None
+        if self.cfg.memory.visibility_aware:
+            visible = visible_slots(
+                memory.get("mean"), memory.get("valid"), tensordict.get(("obs", "depth")),
+                tensordict.get(("obs", "intrinsics")), tensordict.get(("obs", "cam2world")),
+            )
+        new_memory, stats = self.writer(
+            memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
+        )
+        tensordict.set(("uma", "z_mem"), out["z_mem"])
+        tensordict.set(("uma", "match"), out["match"])
+        for key, value in stats.items():
+            tensordict.set(("uma", key), value)
+        tensordict.set(("next", "memory"), new_memory)
+        return tensordict

@@ -1,0 +1,164 @@
+"""``MemoryWriter``: the write stream of UMA (paper stage 4, (i)-(v)).
+
+From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
+
+(i)   evidence w_k = sum_j A_jk
+(ii)  soft-aggregated observation; the position update uses the centroid-offset form of DESIGN
+      section 5 (each memory object moves rigidly by the matched displacement of its centroid),
+      or eq. (update) literally with ``MemoryConfig.literal_update``
+(iii) eta_k = sigma(MLP_eta([h~_k; w_k; PE_T^rel(t_m, t)]))  (or a fixed gate for the ablation)
+(iv)  e_k <- sigma(logit(e_k) + gamma log(w_k + eps)), learnable gamma; prune e_k < theta_e
+(v)   p_new_j = sigma(MLP_ins(q_j^obs,(L)) - lambda * score_j), learnable lambda; live Gaussians of
+      tokens with p_new > 0.5 are inserted (straight-through: inserted existence carries p_new's
+      gradient, so the loss reaches the insertion head).
+
+Beyond the paper (see DESIGN section 5): w_k is a share of softmax mass spread over all the
+Gaussians of a matched object, so log(w_k) is strongly negative even for well-matched entries
+of large objects. The evidence fed to the existence update is w_k times the size of k's memory
+object, the object's total matched mass, which is ~1 when one observation token covers it
+(existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
+``score_j`` is the total matched mass of token j (``insert_score="mass"``) or the paper's
+max_k A_jk scaled by the live count (``"max"``).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from gm_rl.config import MemoryConfig
+from gm_rl.memory import ops
+
+
+def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.03) -> torch.Tensor:
+    """Which memory Gaussians an observation could have seen: projected inside some view, in front
+    of the camera, and not behind the observed surface (depth + margin).
+
+    mean [B,N,3] metres world; valid [B,N]; depth [B,V,H,W] metres; intrinsics [B,V,3,3];
+    cam2world [B,V,4,4] (OpenCV) -> [B,N] bool.
+    """
+    b, v, h, w = depth.shape
+    world2cam = torch.linalg.inv(cam2world)  # [B,V,4,4]
+    cam = (world2cam[:, :, None, :3, :3] @ mean[:, None, :, :, None]).squeeze(-1) + world2cam[:, :, None, :3, 3]
+    z = cam[..., 2]
+    uvw = (intrinsics[:, :, None] @ cam.unsqueeze(-1)).squeeze(-1)
+    u = (uvw[..., 0] / z.clamp(min=1e-6)).floor().long()
+    r = (uvw[..., 1] / z.clamp(min=1e-6)).floor().long()
+    inside = (z > 1e-3) & (u >= 0) & (u < w) & (r >= 0) & (r < h)
+    flat = (r.clamp(0, h - 1) * w + u.clamp(0, w - 1))
+    observed = depth.reshape(b, v, -1).gather(2, flat)
+    in_front = (observed <= 0) | (z <= observed + margin)  # no hit: nothing occludes it
+    return (inside & in_front).any(1) & valid
+
+
+class MemoryWriter(nn.Module):
+    """Apply one write to the memory; see the module docstring for the equations."""
+
+    def __init__(self, mem: MemoryConfig, obs_dim: int, time_dim: int, eta_hidden: int):
+        super().__init__()
+        self.mem = mem
+        self.mlp_eta = nn.Sequential(
+            nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
+            nn.Linear(eta_hidden, eta_hidden), nn.ReLU(), nn.Linear(eta_hidden, 1),
+        )
+        self.mlp_ins = nn.Sequential(nn.Linear(obs_dim, eta_hidden), nn.ReLU(), nn.Linear(eta_hidden, 1))
+        with torch.no_grad():
+            self.mlp_eta[-1].bias.fill_(-2.0)  # start by mostly preserving the memory
+            self.mlp_ins[-1].bias.fill_(2.0)  # and by inserting what nothing matches
+        self.gamma = nn.Parameter(torch.tensor(0.5))
+        self.lam = nn.Parameter(torch.tensor(4.0))
+
+    def gate(self, h_obs, w, time_features) -> torch.Tensor:
+        """eta [B,N] in (0,1) from h~ [B,N,d], w [B,N], PE_T^rel [B,N,2N_T]."""
+        if self.mem.fixed_eta is not None:
+            return torch.full_like(w, float(self.mem.fixed_eta))
+        return torch.sigmoid(self.mlp_eta(torch.cat([h_obs, w.unsqueeze(-1), time_features], -1)).squeeze(-1))
+
+    def forward(
+        self,
+        memory: TensorDictBase,
+        match: torch.Tensor,
+        q_obs: torch.Tensor,
+        obs_mask: torch.Tensor,
+        obs_centroid: torch.Tensor,
+        live: TensorDictBase,
+        time_features: torch.Tensor,
+        t: torch.Tensor,
+        subtask: torch.Tensor,
+        write: torch.Tensor,
+        visible: torch.Tensor | None = None,
+    ):
+        """One write.
+
+        memory: [B] TensorDict of [B,N,...]; match: [B,N_o,N]; q_obs: [B,N_o,d]; obs_mask [B,N_o];
+        obs_centroid [B,N_o,3]; live: [B] TensorDict of the M live Gaussians (``group`` [B,M]);
+        time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged);
+        visible: optional [B,N] (visibility-aware existence).
+        Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B]).
+        """
+        valid = memory.get("valid")
+        n_live = valid.sum(-1, keepdim=True).clamp(min=1).float()
+        w = ops.match_evidence(match)
+        h_obs = ops.soft_aggregate(match, q_obs)
+        eta = self.gate(h_obs, w, time_features) * valid
+
+        anchor = memory.get("mean") if self.mem.literal_update else ops.object_centroid_of_slots(memory)
+        disp = ops.soft_displacement(match, obs_centroid, anchor, literal=self.mem.literal_update)
+        updated = ops.update_positions(memory, disp, eta, t)
+        evidence = w * object_sizes_of_slots(memory)
+        existence = ops.update_existence(
+            updated.get("existence"), evidence, self.gamma,
+            visibility_mask=visible if self.mem.visibility_aware else None, valid=valid,
+        )
+        updated.set("existence", existence)
+        updated, pruned = ops.prune(updated, self.mem.existence_threshold)
+
+        if self.mem.insert_score == "mass":
+            score = match.sum(-1)
+        else:
+            score = match.amax(-1) * n_live
+        p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
+        updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
+
+        out = _where_batch(write, updated, memory)
+        zero = torch.zeros_like(inserted)
+        stats = dict(
+            eta=eta,
+            p_new=p_new,
+            inserted=torch.where(write, inserted, zero),
+            pruned=torch.where(write, pruned, zero),
+        )
+        return out, stats
+
+    def insert_live(self, memory, live, p_new, t, subtask):
+        """Insert live Gaussians of tokens with p_new > 0.5 (straight-through existence)."""
+        group = live.get("group")
+        token_p = p_new.gather(1, group.clamp(min=0))  # [B, M]
+        hard = (token_p > 0.5).to(token_p.dtype)
+        mask = live.get("valid") & (group >= 0) & hard.bool()
+        new = live.select("mean", "log_scale", "quat", "opacity", "color", "feature").clone(False)
+        new.set("object_id", group)
+        new.set("mask", mask)
+        new.set("existence", self.mem.init_existence * (hard + token_p - token_p.detach()))
+        if ("label", "body_id") in live.keys(True):
+            new.set("label", live.get("label"))
+        return ops.insert(memory, new, t, subtask, init_existence=self.mem.init_existence)
+
+
+def object_sizes_of_slots(memory: TensorDictBase) -> torch.Tensor:
+    """Number of live Gaussians in each slot's memory object: [B, N] float (0 for free slots)."""
+    group, _ = ops.object_groups(memory)
+    n = group.shape[-1]
+    counts = torch.zeros(group.shape[:-1] + (n + 1,), device=group.device).scatter_add_(
+        -1, group + 1, torch.ones_like(group, dtype=torch.float)
+    )
+    return counts.gather(-1, group + 1) * (group >= 0)
+
+
+def _where_batch(cond: torch.Tensor, a: TensorDictBase, b: TensorDictBase) -> TensorDictBase:
+    """Per batch element, the entries of ``a`` where ``cond`` [B] else those of ``b``."""
+    def pick(x, y):
+        c = cond.reshape(cond.shape + (1,) * (x.dim() - cond.dim()))
+        return torch.where(c, x, y)
+
+    return a.apply(pick, b)

@@ -1,0 +1,201 @@
+"""GaussianEncoder, UMA and MemoryWriter on synthetic scenes (no simulator)."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gm_rl.config import get_config
+from gm_rl.memory import empty_memory
+from gm_rl.modules.gaussian_encoder import GaussianEncoder
+from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+from scenes import scene
+
+
+def small_config(**overrides):
+    cfg = get_config("tiny").replace(**{
+        "memory.capacity": 512, "encoder.live_gaussians": 128, "encoder.max_objects": 4,
+        "uma.dim": 32, "uma.layers": 2, "uma.num_read": 4, "uma.llm_dim": 16, "uma.text_dim": 8,
+        **overrides,
+    })
+    return cfg
+
+
+def step_td(obs_td, memory, t, cfg, subtask=0):
+    b = obs_td.batch_size[0]
+    td = obs_td.clone()
+    td.set("memory", memory)
+    td.set("step_count", torch.full((b, 1), t))
+    td.set(("task", "subtask"), torch.full((b, 1), subtask))
+    td.set(("task", "text_embedding"), torch.ones(b, cfg.uma.text_dim))
+    return td
+
+
+def run(modules, obs_td, memory, t, cfg, **kw):
+    td = step_td(obs_td, memory, t, cfg, **kw)
+    for m in modules:
+        td = m(td)
+    return td
+
+
+@pytest.fixture
+def parts():
+    torch.manual_seed(0)
+    cfg = small_config()
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(0)
+    return cfg, [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+
+
+def test_encoder_unprojects_onto_the_scene():
+    cfg = small_config()
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(0)
+    td = enc(scene(batch=2))
+    mean, group, valid = td["live", "mean"], td["live", "group"], td["live", "valid"]
+    assert mean.shape == (2, 128, 3) and valid.all()
+    box = td["live", "color"][..., 1] < 0.2  # red pixels
+    assert box.any() and (~box).any()
+    torch.testing.assert_close(mean[box][:, 2], torch.full_like(mean[box][:, 2], 0.1), atol=0.021, rtol=0)
+    torch.testing.assert_close(mean[~box][:, 2], torch.zeros_like(mean[~box][:, 2]), atol=0.021, rtol=0)
+    assert group[box].unique().numel() == 1 and group[~box].unique().numel() == 1
+    assert td["objects", "mask"].sum(-1).tolist() == [2, 2]
+    box_slot = group[0][box[0]][0]
+    centroid = td["objects", "centroid"][0, box_slot]
+    assert centroid[:2].abs().max() < 0.04 and abs(float(centroid[2].detach()) - 0.1) < 0.021
+
+
+def test_encoder_segmentation_free_grouping_separates_the_box():
+    cfg = small_config(**{"encoder.grouping": "cluster", "encoder.max_objects": 4})
+    obs = scene(size=48, boxes=((0.3, 0.2, 0.1, 0.2),))
+    obs["obs", "segmentation"].zero_()  # nothing to cheat with
+    td = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)(obs)
+    box = td["live", "color"][0, :, 1] < 0.2
+    g = td["live", "group"][0]
+    box_group = g[box].mode().values
+    members = g == box_group
+    assert (members & box).sum() >= 0.9 * box.sum() and (members & ~box).sum() <= 0.1 * members.sum()
+
+
+def test_encoder_bad_depth_never_makes_nan():
+    cfg = small_config()
+    obs = scene()
+    obs["obs", "depth"][..., :8, :] = float("nan")
+    obs["obs", "depth"][..., 8:12, :] = float("inf")
+    obs["obs", "depth"][..., 12:16, :] = 0.0
+    td = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)(obs)
+    assert torch.isfinite(td["live", "mean"]).all()
+    rows = (td["live", "pixel"] % (32 * 32)) // 32
+    assert not (td["live", "valid"] & (rows < 16)).any()
+
+
+def test_encoder_rejects_bad_input():
+    cfg = small_config()
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    obs = scene()
+    obs["obs", "rgb"] = obs["obs", "rgb"].float()
+    with pytest.raises(ValueError, match="rgb"):
+        enc(obs)
+
+
+def test_first_write_inserts_then_stays_bounded(parts):
+    cfg, modules = parts
+    memory = empty_memory(cfg.memory.spec(), 1)
+    for t in range(4):
+        td = run(modules, scene(), memory, t, cfg)
+        memory = td["next", "memory"]
+        live = int(memory["valid"].sum())
+        assert 0 < live <= cfg.memory.capacity
+        assert torch.isfinite(memory["mean"][memory["valid"]]).all()
+        if t == 0:
+            assert td["uma", "inserted"].item() > 0
+    assert td["uma", "match"].shape == (1, 4, 512) and td["uma", "eta"].shape == (1, 512)
+    assert td["uma", "z_mem"].shape == (1, 4, 16)
+
+
+def test_new_object_is_inserted_and_removed_one_pruned(parts):
+    cfg, modules = parts
+    memory = empty_memory(cfg.memory.spec(), 1)
+    first = ((-0.3, -0.3, 0.1, 0.08),)
+    memory = run(modules, scene(boxes=first), memory, 0, cfg)["next", "memory"]
+    ids_before = set(memory["object_id"][memory["valid"]].tolist())
+    with_box = scene(boxes=first + ((0.3, 0.3, 0.2, 0.08),))
+    td = run(modules, with_box, memory, 1, cfg)
+    assert td["uma", "p_new"].max() > 0.5  # the box matches nothing in memory
+    memory = td["next", "memory"]
+    new_ids = set(memory["object_id"][memory["valid"]].tolist()) - ids_before
+    assert new_ids, "the new object got no memory id"
+    new_slots = torch.isin(memory["object_id"], torch.tensor(sorted(new_ids))) & memory["valid"]
+    assert (memory["mean"][new_slots][:, 2] > 0.1).float().mean() > 0.8  # the new box's top, z = 0.2
+    # the box disappears: with the paper's existence update its Gaussians fade and are pruned
+    writer = modules[2].writer
+    with torch.no_grad():
+        writer.gamma.fill_(2.0)
+    for t in range(2, 12):
+        memory = run(modules, scene(boxes=first), memory, t, cfg)["next", "memory"]
+    still = torch.isin(memory["object_id"], torch.tensor(sorted(new_ids))) & memory["valid"]
+    assert still.sum() < 0.2 * new_slots.sum()
+
+
+def test_visibility_aware_existence_keeps_occluded_gaussians():
+    torch.manual_seed(0)
+    cfg = small_config(**{"memory.visibility_aware": True})
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+    with torch.no_grad():
+        modules[2].writer.gamma.fill_(2.0)
+    small = ((0.0, 0.0, 0.05, 0.05),)
+    memory = run(modules, scene(boxes=small), empty_memory(cfg.memory.spec(), 1), 0, cfg)["next", "memory"]
+    small_ids = memory["object_id"][memory["valid"] & (memory["mean"][..., 2] > 0.03)].unique()
+    # a tall wide box now covers the small one: its Gaussians are behind the observed surface
+    cover = ((0.0, 0.0, 0.3, 0.12),)
+    for t in range(1, 8):
+        memory = run(modules, scene(boxes=cover), memory, t, cfg)["next", "memory"]
+    kept = torch.isin(memory["object_id"], small_ids) & memory["valid"]
+    assert kept.sum() > 0
+
+
+def test_cap_is_never_exceeded():
+    torch.manual_seed(0)
+    cfg = small_config(**{"memory.capacity": 64})
+    modules = [GaussianEncoder(cfg.encoder, cfg.memory.feature_dim), ReadQueries(cfg), GaussianMemory(cfg)]
+    memory = empty_memory(cfg.memory.spec(), 2)
+    for t in range(6):
+        x = 0.15 * (t % 3) - 0.15
+        td = run(modules, scene(batch=2, boxes=((x, -x, 0.1, 0.05),)), memory, t, cfg)
+        memory = td["next", "memory"]
+        assert (memory["valid"].sum(-1) <= 64).all()
+
+
+def test_gradients_from_z_mem_reach_eta_match_and_existence(parts):
+    cfg, modules = parts
+    memory = empty_memory(cfg.memory.spec(), 1)
+    boxes = [((0.0, 0.0, 0.1, 0.06),), ((0.04, 0.0, 0.1, 0.06),), ((0.08, 0.0, 0.1, 0.06),)]
+    for t, b in enumerate(boxes):
+        td = run(modules, scene(boxes=b), memory, t, cfg)
+        memory = td["next", "memory"]
+    td = run(modules, scene(boxes=boxes[-1]), memory, 3, cfg)
+    td["uma", "z_mem"].square().mean().backward()
+    writer, uma = modules[2].writer, modules[2].uma
+    grads = {
+        "MLP_eta": writer.mlp_eta[0].weight.grad,
+        "gamma (existence)": writer.gamma.grad,
+        "MLP_ins (insertion)": writer.mlp_ins[0].weight.grad,
+        "cross-attention (A_match)": uma.layers[-1].cross.q.weight.grad,
+    }
+    for name, g in grads.items():
+        assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0, name
+
+
+@pytest.mark.slow
+def test_paper_sizes_run_forward_and_write_on_cpu():
+    cfg = get_config("paper")
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+    memory = empty_memory(cfg.memory.spec(), 1)
+    obs = scene(views=3, size=96, boxes=((0.0, 0.0, 0.1, 0.05), (0.2, 0.1, 0.05, 0.04)))
+    with torch.no_grad():
+        for t in range(2):
+            td = run(modules, obs, memory, t, cfg)
+            memory = td["next", "memory"]
+    assert td["uma", "match"].shape == (1, 20, 32768)
+    assert td["uma", "z_mem"].shape == (1, 64, 4096)
+    assert 0 < memory["valid"].sum() <= 32768
