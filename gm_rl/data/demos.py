@@ -23,11 +23,13 @@ Compact codecs (decoded back to DESIGN section 4 dtypes on load):
 ``obs/depth`` float32 m -> uint16 mm (0 = no hit, inf/nan -> 0, clamped at 65.535 m);
 every ``*segmentation`` int64 -> int16; ``("task","instruction")`` str -> ``("task",
 "instruction_index")`` int16 [T] into ``strings.json``. rgb stays uint8, the rest keeps its dtype.
-Bytes per step at three_view 128x128: ~443 KB (rgb 147 KB, depth 98 KB, two segmentations 98 KB
+Bytes per step at three_view 128x128: 442.9 KB measured (rgb 147 KB, depth 98 KB, two segmentations 98 KB
 each, the rest < 1 KB), against ~1.13 MB in DESIGN dtypes; ``DemoDataset.bytes_per_step`` measures it.
 
 Writes are atomic against a killed process: an episode is recorded in memory, memmapped into
-``.tmp-*``, checksummed, fsynced and renamed into place. One collection per dataset at a time.
+``.tmp-*``, checksummed and renamed into place. There is no fsync (it cost ~0.7 s per episode
+here), so a power loss may leave a complete-looking episode with bad bytes: the checksums catch
+it on load. One collection per dataset at a time.
 """
 from __future__ import annotations
 
@@ -209,10 +211,13 @@ def record_episode(env, policy, *, max_steps: int | None = None):
 
 
 def _unbatch_string(value) -> str:
-    while not isinstance(value, str):
+    """The one instruction of a single-env step (str, NonTensorData or a [1] NonTensorStack)."""
+    for _ in range(4):
+        if isinstance(value, str):
+            return value
         value = value.tolist() if hasattr(value, "tolist") else value
         value = value[0] if isinstance(value, (list, tuple)) else value
-    return value
+    raise TypeError(f"expected one instruction string per step, got {type(value).__name__}")
 
 
 def _index_rows(rows: list, strings: list, final_string: str):
@@ -239,12 +244,6 @@ def _data_files(ep_dir: Path) -> list:
     return sorted(p for p in ep_dir.rglob("*") if p.is_file() and p.relative_to(ep_dir) != Path("meta.json"))
 
 
-def _fsync_tree(ep_dir: Path) -> None:
-    for path in [*_data_files(ep_dir), ep_dir / "meta.json"]:
-        with open(path, "rb") as f:
-            os.fsync(f.fileno())
-
-
 def write_episode(root, index: int, steps, final, instructions: list, codecs: dict, meta: dict) -> Path:
     """Write episode ``index`` to ``<root>/episodes/000index`` atomically; return its dir.
 
@@ -258,8 +257,8 @@ def write_episode(root, index: int, steps, final, instructions: list, codecs: di
     tmp = ep_root / f".tmp-{episode_name(index)}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     steps = steps.clone(False).set("episode_id", torch.full(steps.batch_size, index, dtype=torch.int64))
-    steps.memmap_(tmp / "steps")
-    final.memmap_(tmp / "final")
+    steps.memmap(tmp / "steps")  # memmap (a copy), not memmap_: the caller's tensors stay in RAM
+    final.memmap(tmp / "final")
     (tmp / "strings.json").write_text(json.dumps({"instructions": instructions}))
     files = {str(p.relative_to(tmp)): _sha256(p) for p in _data_files(tmp)}
     step_bytes = sum((tmp / f).stat().st_size for f in files if f.startswith("steps/") and f.endswith(".memmap"))
@@ -270,7 +269,6 @@ def write_episode(root, index: int, steps, final, instructions: list, codecs: di
     )
     full_meta.update(meta)
     (tmp / "meta.json").write_text(json.dumps(full_meta, indent=1, sort_keys=True))
-    _fsync_tree(tmp)
     return _commit(tmp, final_dir)
 
 
@@ -543,12 +541,18 @@ def run_worker(config: dict, indices: list, report) -> None:
     by_k = {}
     for i in indices:
         by_k.setdefault(schedule(config["num_subtasks"], i), []).append(i)
-    for k, group in by_k.items():
-        env = _build_env(config, k)
-        try:
+    env = None
+    try:
+        for k, group in by_k.items():
+            # build the next env before closing the last: closing a process's last SAPIEN env
+            # tears down the renderer, and re-creating it costs ~13 s of CPU here
+            previous, env = env, _build_env(config, k)
+            if previous is not None:
+                previous.close()
             for i in group:
                 report(collect_episode(env, config, i, k))
-        finally:
+    finally:
+        if env is not None:
             env.close()
 
 

@@ -1,0 +1,54 @@
+"""Atomic, checksummed checkpoints: nothing half-written is ever visible, corruption is detected.
+
+``save_checkpoint`` writes ``path.tmp``, fsyncs, records the sha256 in ``path.sha256`` and renames
+both into place; ``load_checkpoint`` recomputes the digest and refuses a mismatch.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+
+import torch
+
+
+class CorruptCheckpointError(RuntimeError):
+    """A checkpoint whose bytes do not match its recorded sha256."""
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_checkpoint(state: dict, path: str) -> str:
+    """Write ``state`` (anything ``torch.save`` takes) to ``path`` atomically; returns path."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)) or ".", exist_ok=True)
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        torch.save(state, f)
+        f.flush()
+        os.fsync(f.fileno())
+    digest = _sha256(tmp)
+    with open(path + ".sha256.tmp", "w") as f:
+        f.write(digest + "\n")
+    os.replace(path + ".sha256.tmp", path + ".sha256")
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str, map_location="cpu") -> dict:
+    """Load a checkpoint written by ``save_checkpoint``, verifying its checksum."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path!r}")
+    digest_file = path + ".sha256"
+    if os.path.exists(digest_file):
+        expected = open(digest_file).read().strip()
+        actual = _sha256(path)
+        if actual != expected:
+            raise CorruptCheckpointError(
+                f"checkpoint {path!r} is corrupted: sha256 {actual[:12]}... != recorded {expected[:12]}..."
+            )
+    return torch.load(path, map_location=map_location, weights_only=False)
