@@ -1,1 +1,80 @@
-"""Placeholder: being written."""
+"""Scripted expert of ``GM-HiddenBin-v1`` (stateless waypoints on privileged state).
+
+Reads ``("privileged", "subtask_kind" | "tcp_pose" | "target_pose" | "goal_pos" | "is_grasped" |
+"target_placed")``:
+
+- ``put_in_bin`` (kind 0): ``primitives.pick_place`` to a release point just above the named bin's
+  walls (the cube drops in); once the cube is released inside the bin, rise clear of the lids.
+- ``pick_place`` (kind 1): ``primitives.pick_place`` to the marker.
+- ``touch_lid`` (kind 2): :func:`touch` the top of the lid the privileged state names.
+
+``touch`` is a new general primitive (rise to a safe height, travel above the point, descend onto
+it with the gripper closed); the lead may move it into ``primitives``.
+"""
+from __future__ import annotations
+
+import torch
+
+from gm_rl.envs.experts import primitives as P
+from gm_rl.envs.experts.base import ScriptedExpert, register_expert
+
+KIND_PUT_IN_BIN, KIND_PICK_PLACE, KIND_TOUCH_LID = 0, 1, 2
+SAFE_HEIGHT = 0.08  # travel this far above a touch point
+RETREAT_Z = 0.20  # after dropping the cube in a bin, rise to this height
+
+
+def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT, xy_tolerance: float = 0.01):
+    """One step towards touching ``point`` [B, 3] from above (gripper closed, TCP pointing down).
+
+    Phases from the state: far in xy and low -> rise; far in xy -> travel at ``point + safe_height``;
+    above the point -> descend onto it.
+    """
+    tcp = tcp_pose[..., :3]
+    col = lambda m: m.unsqueeze(-1)  # noqa: E731
+    offset_xy = (point - tcp)[..., :2].norm(dim=-1)
+    above = point.clone()
+    above[..., 2] = point[..., 2] + safe_height
+    low = tcp[..., 2] < point[..., 2] + safe_height * 0.6
+    far = offset_xy > xy_tolerance
+    rise = tcp.clone()
+    rise[..., 2] = above[..., 2]
+    target = torch.where(col(far), torch.where(col(low & (offset_xy > 3 * xy_tolerance)), rise, above), point)
+    rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(offset_xy)))
+    return P.action(P.move_to(tcp, target), rot, P.CLOSED)
+
+
+@register_expert("GM-HiddenBin-v1")
+class HiddenBinExpert(ScriptedExpert):
+    in_keys = [
+        ("privileged", "subtask_kind"),
+        ("privileged", "tcp_pose"),
+        ("privileged", "target_pose"),
+        ("privileged", "goal_pos"),
+        ("privileged", "is_grasped"),
+        ("privileged", "target_placed"),
+    ]
+
+    def act(self, td):
+        kind = td.get(("privileged", "subtask_kind")).reshape(-1)
+        tcp = td.get(("privileged", "tcp_pose"))
+        obj = td.get(("privileged", "target_pose"))
+        goal = td.get(("privileged", "goal_pos"))
+        grasped = td.get(("privileged", "is_grasped")).reshape(-1).bool()
+        placed = td.get(("privileged", "target_placed")).reshape(-1).bool()
+        col = lambda m: m.unsqueeze(-1)  # noqa: E731
+
+        pick = P.pick_place(tcp, obj, goal, grasped)
+        # pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the goal
+        # in xy while lowering (the arm drifts near its base); within 3 cm, lower and correct at once.
+        off = (goal - obj[..., :3])[..., :2].norm(dim=-1)
+        lowering = grasped & (off < 0.03) & (obj[..., 2] < goal[..., 2] + P.HOVER + 0.01)
+        at_goal = (goal - obj[..., :3]).norm(dim=-1) < 0.012
+        place = P.action(P.move_to(tcp[..., :3], tcp[..., :3] + goal - obj[..., :3]), pick[..., 3:6], torch.where(at_goal, P.OPEN, P.CLOSED))
+        pick = torch.where(col(lowering), place, pick)
+        up = tcp[..., :3].clone()
+        up[..., 2] = torch.clamp(up[..., 2], min=RETREAT_Z)
+        retreat = P.action(P.move_to(tcp[..., :3], up), torch.zeros_like(tcp[..., :3]), P.OPEN)
+        bin_action = torch.where(col(placed & ~grasped), retreat, pick)
+        touch_action = touch(tcp, goal)
+        out = torch.where(col(kind == KIND_PUT_IN_BIN), bin_action, pick)
+        return torch.where(col(kind == KIND_TOUCH_LID), touch_action, out)
