@@ -15,7 +15,8 @@ class CorruptCheckpointError(RuntimeError):
     """A checkpoint whose bytes do not match its recorded sha256."""
 
 
-def _sha256(path: str) -> str:
+def sha256_file(path) -> str:
+    """Hex sha256 of a file's bytes (read in 1 MiB blocks)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -31,7 +32,7 @@ def save_checkpoint(state: dict, path: str) -> str:
         torch.save(state, f)
         f.flush()
         os.fsync(f.fileno())
-    digest = _sha256(tmp)
+    digest = sha256_file(tmp)
     with open(path + ".sha256.tmp", "w") as f:
         f.write(digest + "\n")
     os.replace(path + ".sha256.tmp", path + ".sha256")
@@ -46,7 +47,7 @@ def load_checkpoint(path: str, map_location="cpu") -> dict:
     digest_file = path + ".sha256"
     if os.path.exists(digest_file):
         expected = open(digest_file).read().strip()
-        actual = _sha256(path)
+        actual = sha256_file(path)
         if actual != expected:
             raise CorruptCheckpointError(
                 f"checkpoint {path!r} is corrupted: sha256 {actual[:12]}... != recorded {expected[:12]}..."

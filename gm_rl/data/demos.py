@@ -33,7 +33,6 @@ it on load. One collection per dataset at a time.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import re
@@ -45,6 +44,8 @@ from pathlib import Path
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from torchrl.envs.utils import step_mdp
+
+from gm_rl.checkpoint import sha256_file
 
 FORMAT_VERSION = 1
 EPISODE_DIR = re.compile(r"^\d{6}$")
@@ -231,14 +232,6 @@ def _index_rows(rows: list, strings: list, final_string: str):
 
 
 # ---------------------------------------------------------------------------- writing
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _data_files(ep_dir: Path) -> list:
     """Every file of an episode except its ``meta.json`` (which holds their checksums)."""
     return sorted(p for p in ep_dir.rglob("*") if p.is_file() and p.relative_to(ep_dir) != Path("meta.json"))
@@ -260,7 +253,7 @@ def write_episode(root, index: int, steps, final, instructions: list, codecs: di
     steps.memmap(tmp / "steps")  # memmap (a copy), not memmap_: the caller's tensors stay in RAM
     final.memmap(tmp / "final")
     (tmp / "strings.json").write_text(json.dumps({"instructions": instructions}))
-    files = {str(p.relative_to(tmp)): _sha256(p) for p in _data_files(tmp)}
+    files = {str(p.relative_to(tmp)): sha256_file(p) for p in _data_files(tmp)}
     step_bytes = sum((tmp / f).stat().st_size for f in files if f.startswith("steps/") and f.endswith(".memmap"))
     full_meta = dict(
         format_version=FORMAT_VERSION, index=index, length=int(steps.batch_size[0]), codecs=codecs,
@@ -317,7 +310,7 @@ def verify_episode(ep_dir: Path, meta: dict) -> None:
         if rel not in present or rel not in expected:
             state = "missing" if rel not in present else "not listed in meta.json"
             raise CorruptEpisodeError(f"episode {ep_dir}: file {rel} is {state}; delete the episode dir and rerun collect_demos")
-        got = _sha256(ep_dir / rel)
+        got = sha256_file(ep_dir / rel)
         if got != expected[rel]:
             raise CorruptEpisodeError(
                 f"episode {ep_dir}: file {rel} is corrupted (sha256 {got[:12]}..., meta.json says "
