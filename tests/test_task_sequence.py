@@ -164,3 +164,28 @@ def test_picking_the_wrong_twin_fails(cached_env):
             break
     assert bool(td["terminated"].any()) and not bool(td["success"].any())
     assert "not the target" in env.unwrapped.fail_reason[0]
+
+
+def test_reset_is_deterministic_whatever_ran_before(cached_env):
+    """The same seed gives the same initial state and the same expert rollout, whether the episode
+    before it was short or long (used to differ: PhysX kept the cubes' contact pairs with the table
+    from the previous episode, so a seed's outcome depended on the seed run before it)."""
+    env = _state_env(cached_env, k=5)
+    expert = make_expert(env)
+
+    def episode(seed, steps):
+        td = _reset(env, seed, num_subtasks=5)
+        start = td["privileged", "object_pose"].clone()
+        ro = env.rollout(steps, expert, auto_reset=False, tensordict=td, break_when_any_done=True).reshape(-1)
+        return start, ro["next", "privileged", "cube_pose"], ro["action"]
+
+    ref = episode(210, 30)
+    episode(209, 200)  # a long episode: pushes, stacks, a hand that ends anywhere
+    again = episode(210, 30)
+    episode(3, 1)
+    once_more = episode(210, 30)
+    for other in (again, once_more):
+        assert torch.equal(other[0], ref[0]), "initial object poses differ"
+        assert other[1].shape == ref[1].shape
+        assert torch.allclose(other[1], ref[1], atol=1e-4), float((other[1] - ref[1]).abs().max())
+        assert torch.allclose(other[2], ref[2], atol=1e-3), float((other[2] - ref[2]).abs().max())

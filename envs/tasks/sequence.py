@@ -71,8 +71,10 @@ MIN_SEP = 0.08  # between cube centres at reset and between a goal and any other
 BASE_X = -0.615
 REACH = (0.50, 0.74)  # radial distance from the robot base (m); beyond ~0.78 the IK stalls at table height
 PUSH_RANGE = (0.08, 0.15)
-PUSH_CLEARANCE = 0.065  # other cubes vs the push corridor (incl. the pusher's approach behind the cube)
+PUSH_CLEARANCE = 0.08  # other cubes vs the push corridor (incl. the pusher's approach behind the cube)
 STACK_CLEARANCE = 0.14  # stacks vs the push corridor
+STACK_HAND_CLEARANCE = 0.12  # stacks vs a cube to grasp or a place goal: the hand, about 20 cm long
+# across its fingers, is low there (its body at the top of a stack) and knocked the top cube off
 
 # success / fail tolerances
 PLACE_TOL, PUSH_TOL, STACK_TOL = 0.025, 0.03, 0.02
@@ -108,6 +110,10 @@ class _World:
 
     def free(self, i):
         return not self.covered(i)
+
+    def clear_of_stacks(self, p, radius=STACK_HAND_CLEARANCE, skip=()):
+        return all(np.linalg.norm(self.xy[j] - p) >= radius for j in range(len(self.xy))
+                   if j not in skip and (self.covered(j) or self.on[j] >= 0))
 
     def clear_of_cubes(self, p, radius, skip=()):
         return all(np.linalg.norm(self.xy[j] - p) >= radius for j in range(len(self.xy)) if j not in skip)
@@ -184,12 +190,14 @@ def _candidate(world: _World, kind: str, rng, t: int, memory_only: bool):
         if ref is None:
             continue
         words, mem = ref
+        if not world.clear_of_stacks(world.xy[i], skip=(i, world.on[i])):
+            continue  # the hand would come down next to a stack to grasp it
         if kind == "pick_place":
             if memory_only and not mem:
                 continue
             for _ in range(30):
                 g = _uniform(rng, GOAL_REGION)
-                if world.clear_of_cubes(g, MIN_SEP):
+                if world.clear_of_cubes(g, MIN_SEP) and world.clear_of_stacks(g, skip=(i,)):
                     return SubTask("pick_place", f"pick up {words} and place it on the marker",
                                    dict(obj=i, goal_kind="marker", goal=g, base=-1, needs_memory=mem,
                                         memory="object identity" if mem else ""))
@@ -217,6 +225,8 @@ def _candidate(world: _World, kind: str, rng, t: int, memory_only: bool):
                 b = int(b)
                 if b == i or world.on[b] != -1 or not world.free(b) or world.on[i] == b:
                     continue
+                if not world.clear_of_stacks(world.xy[b], skip=(i, b, world.on[i])):
+                    continue
                 bref = world.ref(b)
                 if bref is None:
                     continue
@@ -233,7 +243,7 @@ def _candidate(world: _World, kind: str, rng, t: int, memory_only: bool):
             gk, g, words_goal = choices[int(rng.randint(len(choices)))]
             if world.first_moved[i] is None or np.linalg.norm(world.xy[i] - g) < 0.06:
                 continue
-            if not world.clear_of_cubes(g, MIN_SEP - 0.005, skip=(i,)):
+            if not world.clear_of_cubes(g, MIN_SEP - 0.005, skip=(i,)) or not world.clear_of_stacks(g, skip=(i, world.on[i])):
                 continue
             return SubTask("pick_place", f"put {words} {words_goal}",
                            dict(obj=i, goal_kind=gk, goal=np.asarray(g).copy(), base=-1, needs_memory=True,
@@ -338,9 +348,12 @@ class SequenceEnv(GMTaskEnv):
                 yaw[row] = torch.as_tensor(rng.uniform(-np.pi, np.pi, size=NUM_CUBES), dtype=torch.float32)
                 plans.append(make_plan(rng, xy, colors, k))
             xyz[..., 2] = HALF
+            self._refresh_cube_bodies()
             for c in range(NUM_CUBES):
                 q = torch.stack([torch.cos(yaw[:, c] / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw[:, c] / 2)], -1)
                 self.cubes[c].set_pose(Pose.create_from_pq(p=xyz[:, c], q=q))
+                self.cubes[c].set_linear_velocity(torch.zeros(b, 3))
+                self.cubes[c].set_angular_velocity(torch.zeros(b, 3))
                 if n == 1:  # per-episode colours (CPU sim: one scene per env)
                     self._set_color(c, COLORS[self.cube_colors[int(env_idx[0])][c]])
         self._start_episode(env_idx, plans)
@@ -348,6 +361,24 @@ class SequenceEnv(GMTaskEnv):
             self.ref_pos[i, :, :2] = self.start_xy[i]
             self.ref_pos[i, :, 2] = HALF
         self._show_marker(env_idx.tolist())
+
+    def _refresh_cube_bodies(self) -> None:
+        """Drop the cubes' PhysX history: take each cube out of the scene and put it back.
+
+        ``set_pose`` only teleports a body; PhysX keeps its contact pairs with the table (the pair
+        never ends, the cube stays over the table), their cached manifolds and friction anchors, and
+        the broadphase state from the previous episode, so the same seed used to play out
+        differently depending on the episode before it (seed 210: failed at sub-task 2 when run
+        first, reached sub-task 8 inside a seed loop). Removing and re-adding the body (one at a
+        time, so it gets its old handle back) rebuilds those pairs from scratch, as in a fresh scene.
+        CPU sim only (one scene per process); the GPU sim keeps its own buffers.
+        """
+        if self.gpu_sim_enabled:
+            return
+        for cube in self.cubes:
+            for body in cube._bodies:
+                body.disable()
+                body.enable()
 
     def _sample_layout(self, rng) -> np.ndarray:
         for _ in range(1000):
