@@ -37,7 +37,7 @@ MAX_DEPTH = 5.0  # metres; farther hits are treated as background sky
 # Segmentation-free k-means feature scales (metres per unit): height above the table and colour
 # separate objects from the table better than planar position does.
 HEIGHT_WEIGHT = 3.0
-COLOR_WEIGHT = 2.0
+COLOR_WEIGHT = 4.0
 
 
 def check_views(rgb, depth, seg, intrinsics, cam2world) -> None:

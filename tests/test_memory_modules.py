@@ -63,11 +63,14 @@ def test_encoder_unprojects_onto_the_scene():
     assert centroid[:2].abs().max() < 0.04 and abs(float(centroid[2].detach()) - 0.1) < 0.021
 
 
-def test_encoder_segmentation_free_grouping_separates_the_box():
+@pytest.mark.parametrize("seed", range(5))
+def test_encoder_segmentation_free_grouping_separates_the_box(seed):
     cfg = small_config(**{"encoder.grouping": "cluster", "encoder.max_objects": 4})
     obs = scene(size=48, boxes=((0.3, 0.2, 0.1, 0.2),))
     obs["obs", "segmentation"].zero_()  # nothing to cheat with
-    td = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)(obs)
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(seed)
+    td = enc(obs)
     box = td["live", "color"][0, :, 1] < 0.2
     g = td["live", "group"][0]
     box_group = g[box].mode().values
