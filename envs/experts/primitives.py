@@ -15,24 +15,12 @@ import math
 
 import torch
 
+from gm_rl.memory.ops import quat_to_rotmat
+
 POS_SCALE = 0.1  # metres per unit action
 ROT_SCALE = 0.1  # radians per unit action
 OPEN, CLOSED = 1.0, -1.0
 HOVER = 0.10  # metres above the grasp / place point while travelling
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """``q`` [..., 4] wxyz -> rotation matrices [..., 3, 3]."""
-    q = q / q.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def matrix_log(rot: torch.Tensor) -> torch.Tensor:
@@ -52,7 +40,7 @@ def matrix_log(rot: torch.Tensor) -> torch.Tensor:
 
 def yaw_of(q: torch.Tensor) -> torch.Tensor:
     """Heading (rotation about world z) of the x axis of frames ``q`` [..., 4] wxyz -> [...] rad."""
-    rot = quat_to_matrix(q)
+    rot = quat_to_rotmat(q)
     return torch.atan2(rot[..., 1, 0], rot[..., 0, 0])
 
 
@@ -79,7 +67,7 @@ def move_to(tcp_pos: torch.Tensor, target: torch.Tensor, gain: float = 1.0) -> t
 
 def orient_down(tcp_quat: torch.Tensor, yaw: torch.Tensor, gain: float = 1.0) -> torch.Tensor:
     """Rotation action [..., 3] that turns the TCP to point down with heading ``yaw``."""
-    current = quat_to_matrix(tcp_quat)
+    current = quat_to_rotmat(tcp_quat)
     desired = rot_z(yaw) @ DOWN.to(tcp_quat)
     error = matrix_log(desired @ current.transpose(-1, -2))  # world-frame rotation still to do
     return (error * gain / ROT_SCALE).clamp(-1.0, 1.0)
