@@ -70,7 +70,7 @@ def step_inputs(cfg, n):
 def flops(cfg, n):
     d, layers, q = cfg.uma.dim, cfg.uma.layers, cfg.encoder.max_objects + cfg.uma.num_read
     per_layer = 2 * n * d * 2 * d + 2 * 2 * q * n * d
-    tokenizer = 2 * n * ((3 + 6 + 1 + cfg.memory.feature_dim) * d + d * d) + 2 * n * (39 + 2 * cfg.memory.time_bands) * d
+    tokenizer = 2 * n * ((3 + 6 + 1 + 3 + cfg.memory.feature_dim) * d + d * d) + 2 * n * (39 + 2 * cfg.memory.time_bands) * d
     return layers * per_layer + tokenizer
 
 

@@ -61,11 +61,40 @@ class UMAConfig:
 
 
 @dataclass
+class PolicyConfig:
+    """Everything after UMA: 2D tokens, proprio, backbone, action and completion heads, losses."""
+
+    memory: bool = True  # False: the "w/o memory" baseline (no Z_mem; same backbone and heads)
+    visual: str = "cnn"  # VisualTokenizer backend: "cnn" | "dinov2" | "siglip" (transformers configs/local weights)
+    visual_path: str | None = None  # local folder of a DINOv2 / SigLIP vision tower
+    visual_grid: int = 2  # cnn: tokens per view = grid x grid
+    visual_hidden: int = 32
+    backbone: str = "transformer"  # "transformer" (trained from scratch) | "hf" (local causal LM + LoRA)
+    backbone_path: str | None = None  # local Hugging Face causal LM folder (None with "hf": a tiny random Llama)
+    backbone_layers: int = 2
+    backbone_heads: int = 4
+    lora_rank: int = 8
+    text_path: str | None = None  # local text-encoder folder (CLIP or any HF text model); None: MiniLM
+    horizon: int = 8  # H: action chunk length
+    action_dim: int = 7
+    head_hidden: int = 256
+    diffusion_steps: int = 100  # DDPM training steps (squaredcos_cap_v2)
+    inference_steps: int = 10  # DDIM steps at inference
+    write_every: int = 1  # k: write the memory every k steps and at completion events
+    completion_source: str = "predicted"  # "predicted" (the completion head) | "env" (ground-truth event)
+    lambda_complete: float = 1.0  # paper: lambda_c = 1.0, lambda_t = 0.1, lambda_u = 0.5
+    lambda_temporal: float = 0.1
+    lambda_update: float = 0.5
+    relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones
+
+
+@dataclass
 class Config:
     name: str = "tiny"
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     uma: UMAConfig = field(default_factory=UMAConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def replace(self, **overrides) -> "Config":
         """A copy with dotted overrides, e.g. ``cfg.replace(**{"memory.capacity": 2048})``."""
@@ -88,6 +117,8 @@ def _paper() -> Config:
         memory=MemoryConfig(capacity=32768, feature_dim=32, t_max=1000, time_bands=10),
         encoder=EncoderConfig(live_gaussians=8192, max_objects=20, hidden=64),
         uma=UMAConfig(dim=768, heads=12, layers=6, num_read=64, ffn_mult=4, eta_hidden=256, llm_dim=4096),
+        # Prismatic Llama-2-7B + DINOv2 / SigLIP: give local weights (backbone_path, visual_path)
+        policy=PolicyConfig(visual="dinov2", backbone="hf", backbone_heads=32, horizon=16, head_hidden=1024, lora_rank=32),
     )
 
 
@@ -105,4 +136,21 @@ def as_dict(cfg) -> dict:
     """Nested plain dict of a config (for logging)."""
     if is_dataclass(cfg):
         return {f.name: as_dict(getattr(cfg, f.name)) for f in fields(cfg)}
+    return cfg
+
+
+def config_from_dict(data: dict) -> Config:
+    """Inverse of ``as_dict`` (e.g. a config stored in a checkpoint); unknown fields are refused."""
+    cfg = Config()
+    for section, values in data.items():
+        if section == "name":
+            cfg.name = values
+            continue
+        if not hasattr(cfg, section):
+            raise KeyError(f"unknown config section {section!r}")
+        target = getattr(cfg, section)
+        for key, value in values.items():
+            if not hasattr(target, key):
+                raise KeyError(f"unknown config field {section}.{key}")
+            setattr(target, key, tuple(value) if isinstance(getattr(target, key), tuple) else value)
     return cfg

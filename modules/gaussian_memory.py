@@ -104,7 +104,8 @@ class GaussianMemory(TensorDictModuleBase):
         quat = torch.where(valid.unsqueeze(-1), memory.get("quat"), memory.get("quat").new_tensor(IDENTITY_QUAT))
         time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
         tokens = self.tokenizer(
-            memory.get("mean"), memory.get("log_scale"), quat, memory.get("opacity"), memory.get("feature"), time_features
+            memory.get("mean"), memory.get("log_scale"), quat, memory.get("opacity"), memory.get("color"),
+            memory.get("feature"), time_features,
         )
         return tokens, time_features
 
@@ -119,7 +120,7 @@ class GaussianMemory(TensorDictModuleBase):
         obs_mask = tensordict.get(("objects", "mask"))
         centroid = tensordict.get(("objects", "centroid"))
 
-        live_tokens = self.tokenizer(live.get("mean"), live.get("log_scale"), live.get("quat"), live.get("opacity"), live.get("feature"))
+        live_tokens = self.tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
         q_obs = pool_objects(live_tokens, live.get("group"), n_o) + self.tokenizer.pos_encoding(centroid)
         mem_tokens, time_features = self.memory_tokens(memory, t)
         out = self.uma(

@@ -1,5 +1,9 @@
 """Gaussian tokens: g = MLP_enc([mu; vec Sigma; alpha; h]) + PE_3D(mu) (+ PE_T^rel(t_m, t) for memory).
 
+h is the Gaussian's appearance: its colour c (the degree-0 SH term of 3DGS) and its learned feature
+vector. The colour enters explicitly because instructions name objects by colour ("the red cube")
+and a frozen or freshly initialised encoder's features need not carry it.
+
 Paper eq. (temporal_enc) for memory entries and the live-token form before eq. (obs_token); one
 ``GaussianTokenizer`` serves both, so observation and memory tokens live in the same space. The
 Fourier encodings are mapped to width d by linear projections (their raw widths differ from d).
@@ -21,7 +25,7 @@ class GaussianTokenizer(nn.Module):
     def __init__(self, mem: MemoryConfig, dim: int):
         super().__init__()
         self.mem = mem
-        in_dim = 3 + 6 + 1 + mem.feature_dim
+        in_dim = 3 + 6 + 1 + 3 + mem.feature_dim
         self.mlp_enc = nn.Sequential(nn.Linear(in_dim, dim), nn.ReLU(), nn.Linear(dim, dim))
         self.proj_pos = nn.Linear(pe_3d_dim(mem.pe_bands), dim)
         self.proj_time = nn.Linear(2 * mem.time_bands, dim)
@@ -40,10 +44,10 @@ class GaussianTokenizer(nn.Module):
         """PE_T(t) of absolute indices (e.g. the sub-task index tau): [...] -> [..., 2 N_T]."""
         return pe_time(t, 2 * self.mem.time_bands, self.mem.t_max).float()
 
-    def forward(self, mean, log_scale, quat, opacity, feature, time_features=None) -> torch.Tensor:
-        """mean [...,N,3], log_scale [...,N,3], quat [...,N,4], opacity [...,N,1], feature [...,N,F],
-        optional time_features [...,N,2N_T] -> tokens [..., N, d]."""
-        x = torch.cat([mean, cov_vec6(log_scale, quat), opacity, feature], -1)
+    def forward(self, mean, log_scale, quat, opacity, color, feature, time_features=None) -> torch.Tensor:
+        """mean [...,N,3], log_scale [...,N,3], quat [...,N,4], opacity [...,N,1], color [...,N,3] in
+        [0,1], feature [...,N,F], optional time_features [...,N,2N_T] -> tokens [..., N, d]."""
+        x = torch.cat([mean, cov_vec6(log_scale, quat), opacity, color, feature], -1)
         tokens = self.mlp_enc(x) + self.pos_encoding(mean)
         if time_features is not None:
             tokens = tokens + self.proj_time(time_features)

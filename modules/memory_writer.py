@@ -120,7 +120,7 @@ class MemoryWriter(nn.Module):
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
-        out = _where_batch(write, updated, memory)
+        out = ops.where_batch(write, updated, memory)
         zero = torch.zeros_like(inserted)
         stats = dict(
             eta=eta,
@@ -153,12 +153,3 @@ def object_sizes_of_slots(memory: TensorDictBase) -> torch.Tensor:
         -1, group + 1, torch.ones_like(group, dtype=torch.float)
     )
     return counts.gather(-1, group + 1) * (group >= 0)
-
-
-def _where_batch(cond: torch.Tensor, a: TensorDictBase, b: TensorDictBase) -> TensorDictBase:
-    """Per batch element, the entries of ``a`` where ``cond`` [B] else those of ``b``."""
-    def pick(x, y):
-        c = cond.reshape(cond.shape + (1,) * (x.dim() - cond.dim()))
-        return torch.where(c, x, y)
-
-    return a.apply(pick, b)

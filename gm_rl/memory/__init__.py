@@ -19,6 +19,7 @@ from .ops import (
     soft_displacement,
     update_existence,
     update_positions,
+    where_batch,
 )
 from .state import (
     ATTRIBUTE_KEYS,

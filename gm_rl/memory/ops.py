@@ -566,3 +566,12 @@ def object_centroid_of_slots(memory: TensorDictBase) -> torch.Tensor:
     group, _ = object_groups(memory)
     c = _gather_slots(centroid, group.clamp(min=0))
     return torch.where((group >= 0).unsqueeze(-1), c, torch.zeros((), dtype=c.dtype, device=c.device))
+
+
+def where_batch(cond: torch.Tensor, a: TensorDictBase, b: TensorDictBase) -> TensorDictBase:
+    """Per batch element, the entries of memory ``a`` where ``cond`` [B] is True, else those of ``b``."""
+    def pick(x, y):
+        c = cond.reshape(cond.shape + (1,) * (x.dim() - cond.dim()))
+        return torch.where(c, x, y)
+
+    return a.apply(pick, b)

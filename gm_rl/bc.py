@@ -1,0 +1,171 @@
+"""Sequence-mode behaviour cloning: the policy's modules over [B, T] demonstration episodes with the
+memory threaded through time (DESIGN section 1, paper section "End-to-End Training").
+
+Each step t runs ReadQueries -> GaussianMemory (UMA read + write) -> VisualTokenizer ->
+ProprioEncoder -> Backbone -> heads on the cached frozen-encoder outputs of step t and the memory
+that step t-1 wrote, so the action loss reaches the write gates (L_action -> Z_mem -> UMA ->
+A_match, eta, e). Back-propagation is truncated every ``tbptt`` steps (one optimiser step per
+window; the memory is detached between windows). Writes land every ``write_every`` steps and at
+the demonstration's completion events (teacher forcing of the completion signal).
+
+Shapes: a cached episode is a TensorDict [T]; a batch is [B, T] with ``mask`` [B, T] (False on
+padding past an episode's end).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm import tqdm
+
+from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
+from gm_rl.memory.ops import where_batch
+from gm_rl.memory.state import empty_memory
+from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
+from gm_rl.modules.backbone import Backbone
+from gm_rl.modules.gaussian_encoder import GaussianEncoder
+from gm_rl.modules.gaussian_labeler import GaussianLabeler
+from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+from gm_rl.modules.memory_commit import write_due
+from gm_rl.modules.proprio_encoder import ProprioEncoder
+from gm_rl.modules.text_encoder import TextEncoder
+from gm_rl.modules.visual_tokenizer import VisualTokenizer
+from gm_rl.policy import find_module
+
+OBS_KEEP = [("obs", "rgb"), ("obs", "depth"), ("obs", "intrinsics"), ("obs", "cam2world"), ("obs", "proprio")]
+TASK_KEEP = [("task", "subtask"), ("task", "subtask_done")]
+
+
+def action_chunks(actions: torch.Tensor, horizon: int):
+    """actions [T, A] -> chunks [T, H, A] (step t: actions t..t+H-1) and mask [T, H] (False past the end)."""
+    t = actions.shape[0]
+    idx = torch.arange(t).unsqueeze(1) + torch.arange(horizon)
+    mask = idx < t
+    return actions[idx.clamp(max=t - 1)], mask
+
+
+@torch.no_grad()
+def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder, text: TextEncoder, horizon: int, chunk: int = 32):
+    """What training reads of one decoded demo episode [T]: frozen-encoder outputs, labels, text
+    embeddings, action chunks, and the body-motion masks of the memory losses."""
+    labeler = GaussianLabeler()
+    parts = []
+    for start in range(0, episode.shape[0], chunk):
+        td = episode[start:start + chunk].select(*OBS_KEEP, ("obs", "segmentation"), ("privileged", "segmentation"),
+                                                  ("privileged", "object_pose"), strict=True).clone()
+        labeler(encoder(td))
+        parts.append(td.exclude(("obs", "segmentation"), ("privileged", "segmentation")))
+    out = torch.cat(parts)
+    out.set(("task", "text_embedding"), text.embed(_strings(episode.get(("task", "instruction")))))
+    for key in TASK_KEEP:
+        out.set(key, episode.get(key))
+    chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
+    out.set("action_chunk", chunks)
+    out.set("chunk_mask", chunk_mask)
+    out.set("moved", moved_bodies(out.get(("privileged", "object_pose"))).expand(out.shape[0], -1).clone())
+    out.set("mask", torch.ones(out.shape[0], dtype=torch.bool))
+    return out
+
+
+def _strings(value) -> list:
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    return [value] if isinstance(value, str) else list(value)
+
+
+def collate(episodes: list) -> TensorDictBase:
+    """Pad cached episodes [T_i] to the longest (repeating the last step, ``mask`` False) -> [B, T]."""
+    length = max(e.shape[0] for e in episodes)
+    padded = []
+    for e in episodes:
+        idx = torch.arange(length).clamp(max=e.shape[0] - 1)
+        p = e[idx]
+        p.set("mask", torch.arange(length) < e.shape[0])
+        padded.append(p)
+    return torch.stack(padded)
+
+
+class SequenceBC:
+    """One optimisation pass over a [B, T] batch: ``step(batch) -> dict of mean losses``."""
+
+    def __init__(self, policy, optimizer, tbptt: int = 16, grad_clip: float = 1.0):
+        cfg = policy.config
+        self.cfg, self.policy, self.optimizer = cfg, policy, optimizer
+        self.tbptt, self.grad_clip = tbptt, grad_clip
+        self.read = find_module(policy, ReadQueries)
+        self.memory = find_module(policy, GaussianMemory)
+        self.visual = find_module(policy, VisualTokenizer)
+        self.proprio = find_module(policy, ProprioEncoder)
+        self.backbone = find_module(policy, Backbone)
+        self.head = find_module(policy, DiffusionActionHead)
+        self.completion = find_module(policy, CompletionHead)
+        self.params = [p for p in policy.parameters() if p.requires_grad]
+
+    def forward_step(self, td: TensorDictBase) -> TensorDictBase:
+        for module in (self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion):
+            td = module(td)
+        return td
+
+    def step_losses(self, td: TensorDictBase, old_memory: TensorDictBase, pose_before: torch.Tensor):
+        """Losses of one time step [B] after ``forward_step``; returns (dict of scalars, committed memory)."""
+        p = self.cfg.policy
+        mask = td.get("mask")
+        chunk_mask = td.get("chunk_mask") & mask.unsqueeze(-1)
+        losses = {
+            "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask),
+            "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")), mask),
+        }
+        written = td.get(("next", "memory"))
+        if p.memory:
+            write = write_due(td.get("step_count").reshape(-1), td.get(("task", "subtask_done")).reshape(-1).bool(), p.write_every)
+            new_memory = where_batch(write & mask, written, old_memory)
+        else:
+            new_memory = old_memory
+        pose = td.get(("privileged", "object_pose"))
+        losses["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight)
+        losses["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before))
+        return losses, new_memory
+
+    def weighted(self, losses: dict) -> torch.Tensor:
+        p = self.cfg.policy
+        return (losses["action"] + p.lambda_complete * losses["complete"]
+                + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"])
+
+    def step(self, batch: TensorDictBase) -> dict:
+        """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
+        b, horizon = batch.shape
+        memory = empty_memory(self.cfg.memory.spec(), b)
+        totals, windows = {}, 0
+        for start in range(0, horizon, self.tbptt):
+            memory = memory.detach()
+            window = []
+            for t in range(start, min(start + self.tbptt, horizon)):
+                td = batch[:, t].clone(False)
+                td.set("memory", memory)
+                td.set("step_count", torch.full((b, 1), t, dtype=torch.int64))
+                td = self.forward_step(td)
+                before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
+                losses, memory = self.step_losses(td, memory, before)
+                window.append(losses)
+            mean = {k: torch.stack([w[k] for w in window]).mean() for k in window[0]}
+            self.optimizer.zero_grad(set_to_none=True)
+            self.weighted(mean).backward()
+            torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
+            self.optimizer.step()
+            for k, v in mean.items():
+                totals[k] = totals.get(k, 0.0) + float(v)
+            windows += 1
+        out = {k: v / windows for k, v in totals.items()}
+        out["loss"] = (out["action"] + self.cfg.policy.lambda_complete * out["complete"]
+                       + self.cfg.policy.lambda_temporal * out["temporal"] + self.cfg.policy.lambda_update * out["update"])
+        return out
+
+
+def cache_dataset(dataset, policy, indices=None, progress: bool = True) -> list:
+    """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i]."""
+    encoder = find_module(policy, GaussianEncoder)
+    text = find_module(policy, TextEncoder)
+    indices = range(len(dataset)) if indices is None else indices
+    out = []
+    for i in tqdm(list(indices), desc="caching encoder outputs", disable=not progress):
+        out.append(cache_episode(dataset.episode(i), encoder, text, policy.config.policy.horizon))
+    return out

@@ -1,0 +1,92 @@
+"""``make_policy``: the GaussMemory policy as one ``TensorDictSequential`` (DESIGN sections 1 and 3).
+
+Order (each a TensorDictModule reading and writing named keys):
+
+    GaussianEncoder (FF-3DGS, frozen)  obs -> ("live", ...), ("objects", ...)
+    [GaussianLabeler]                  privileged -> ("live","label", ...)   (labels=True: training/metrics only)
+    TextEncoder                        ("task","instruction") -> ("task","text_embedding")
+    ReadQueries                        text + ("task","subtask") -> ("uma","read_queries")
+    GaussianMemory                     UMA read + write -> ("uma","z_mem"), ("next","memory", ...)
+    VisualTokenizer                    obs -> ("policy","z_2d")
+    ProprioEncoder                     ("obs","proprio") -> ("policy","z_s")
+    Backbone                           [Z_mem; Z_2D; Z_L; Z_S] -> ("policy","context")
+    DiffusionActionHead                context -> ("policy","action_chunk"), "action"
+    CompletionHead                     context -> ("policy","completion_logit")
+    MemoryCommit                       keeps the write every k steps and at completion events
+
+With ``config.policy.memory = False`` the same modules run but no write lands, so the memory stays
+empty and UMA reads only the current frame's tokens (the paper's "w/o memory" row with the same
+parameters). ``torchrl.modules.utils.get_primers_from_module(policy)`` gives the env its memory primer.
+"""
+from __future__ import annotations
+
+import copy
+
+from tensordict.nn import TensorDictSequential
+
+from gm_rl.config import Config
+from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
+from gm_rl.modules.backbone import Backbone, CausalTransformer
+from gm_rl.modules.gaussian_encoder import GaussianEncoder
+from gm_rl.modules.gaussian_labeler import GaussianLabeler
+from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+from gm_rl.modules.memory_commit import MemoryCommit
+from gm_rl.modules.proprio_encoder import ProprioEncoder
+from gm_rl.modules.text_encoder import TextEncoder
+from gm_rl.modules.visual_tokenizer import VisualTokenizer
+
+PANDA_PROPRIO_DIM = 25  # qpos 9 + qvel 9 + TCP pose 7
+
+
+def make_backbone_core(config: Config):
+    p, d = config.policy, config.uma.llm_dim
+    if p.backbone == "transformer":
+        return CausalTransformer(d, p.backbone_layers, p.backbone_heads)
+    if p.backbone == "hf":
+        from gm_rl.modules.hf_backbone import HFCausalLM, tiny_llama_config
+
+        model = p.backbone_path or tiny_llama_config(hidden_size=d, layers=p.backbone_layers, heads=p.backbone_heads)
+        return HFCausalLM(model, d, lora_rank=p.lora_rank)
+    raise ValueError(f"PolicyConfig.backbone must be 'transformer' or 'hf', got {p.backbone!r}")
+
+
+def proprio_dim_of(env) -> int:
+    spec = env.observation_spec
+    if ("obs", "proprio") not in spec.keys(True, True):
+        raise KeyError("make_policy(env=...) needs ('obs','proprio') in the env's observation spec")
+    return int(spec["obs", "proprio"].shape[-1])
+
+
+def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: int | None = None) -> TensorDictSequential:
+    """The policy of ``config`` (see the module docstring). ``env``: read proprio width and check the
+    memory keys from its specs; ``labels``: insert the ``GaussianLabeler`` (reads ``privileged``)."""
+    config = copy.deepcopy(config)
+    p, d = config.policy, config.uma.llm_dim
+    if env is not None:
+        proprio_dim = proprio_dim_of(env)
+        if config.policy.memory and ("memory", "mean") not in env.observation_spec.keys(True, True):
+            raise KeyError("the env carries no ('memory', ...) keys: build it with make_env(..., memory=config)")
+    encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
+    memory = GaussianMemory(config)
+    modules = [encoder] + ([GaussianLabeler()] if labels else []) + [
+        TextEncoder(p.text_path),
+        ReadQueries(config),
+        memory,
+        VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path),
+        ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
+        Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True),
+        DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps),
+        CompletionHead(d),
+        MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
+    ]
+    policy = TensorDictSequential(*modules)
+    policy.config = config
+    return policy
+
+
+def find_module(policy: TensorDictSequential, cls):
+    """The first module of type ``cls`` in ``policy``."""
+    for module in policy.module:
+        if isinstance(module, cls):
+            return module
+    raise KeyError(f"no {cls.__name__} in the policy")

@@ -1,0 +1,120 @@
+"""``DiffusionActionHead`` and ``CompletionHead``: what the backbone's context turns into.
+
+Diffusion head (paper: "decoded by a diffusion-based action head into a_t = [dp, dr, g]"; the design
+follows Diffusion Policy / CogACT): a noise-prediction MLP eps(x_k, k, context) over an action chunk
+of H steps, trained with DDPM (``diffusers.DDPMScheduler``, 100 steps, squaredcos schedule) and
+sampled with DDIM (``diffusers.DDIMScheduler``, 10 steps). Actions are in ``pd_ee_delta_pose`` units
+([-1, 1]), so samples are clipped to that box.
+
+Keys: reads ``("policy","context")`` [B,d]; ``DiffusionActionHead`` writes ``("policy","action_chunk")``
+[B,H,A] and ``action`` [B,A] (the chunk's first step: receding-horizon control); ``CompletionHead``
+writes ``("policy","completion_logit")`` [B,1] (sub-task completion, trained with BCE).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+
+def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of diffusion steps k [B] -> [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(half, device=k.device) / half)
+    angles = k.float().unsqueeze(-1) * freqs
+    return torch.cat([angles.sin(), angles.cos()], -1)
+
+
+class NoiseNet(nn.Module):
+    """eps(x_k [B,H*A], k [B], context [B,d]) -> [B,H*A]: residual MLP conditioned by concatenation."""
+
+    def __init__(self, flat_dim: int, context_dim: int, hidden: int, blocks: int = 3, time_dim: int = 32):
+        super().__init__()
+        self.time_dim = time_dim
+        self.inp = nn.Linear(flat_dim + context_dim + time_dim, hidden)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, hidden), nn.Mish(), nn.Linear(hidden, hidden))
+            for _ in range(blocks)
+        )
+        self.out = nn.Linear(hidden, flat_dim)
+
+    def forward(self, x, k, context):
+        h = self.inp(torch.cat([x, context, timestep_embedding(k, self.time_dim)], -1))
+        for block in self.blocks:
+            h = h + block(h)
+        return self.out(h)
+
+
+class DiffusionActionHead(TensorDictModuleBase):
+    in_keys = [("policy", "context")]
+    out_keys = [("policy", "action_chunk"), "action"]
+
+    def __init__(self, dim: int, horizon: int, action_dim: int = 7, hidden: int = 256,
+                 train_steps: int = 100, inference_steps: int = 10):
+        super().__init__()
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        self.horizon, self.action_dim = horizon, action_dim
+        self.net = NoiseNet(horizon * action_dim, dim, hidden)
+        kwargs = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+                      prediction_type="epsilon")
+        self.train_scheduler = DDPMScheduler(**kwargs)
+        self.sample_scheduler = DDIMScheduler(**kwargs)
+        self.sample_scheduler.set_timesteps(inference_steps)
+        self.generator = None  # a torch.Generator makes sampling reproducible
+
+    def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """DDPM epsilon loss. context [B,d]; target chunk [B,H,A] in [-1,1]; mask [B,H] (False: padding)."""
+        b = context.shape[0]
+        x0 = target.reshape(b, -1)
+        noise = torch.randn_like(x0)
+        k = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (b,), device=x0.device)
+        noisy = self.train_scheduler.add_noise(x0, noise, k)
+        err = (self.net(noisy, k, context) - noise).pow(2).reshape(b, self.horizon, self.action_dim).mean(-1)
+        if mask is None:
+            return err.mean()
+        mask = mask.to(err.dtype)
+        return (err * mask).sum() / mask.sum().clamp(min=1)
+
+    @torch.no_grad()
+    def sample(self, context: torch.Tensor) -> torch.Tensor:
+        """DDIM sampling: context [B,d] -> action chunk [B,H,A] in [-1,1]."""
+        b = context.shape[0]
+        x = torch.randn(b, self.horizon * self.action_dim, generator=self.generator, device=context.device)
+        for k in self.sample_scheduler.timesteps:
+            eps = self.net(x, k.expand(b).to(context.device), context)
+            x = self.sample_scheduler.step(eps, k, x).prev_sample
+        return x.clamp(-1.0, 1.0).reshape(b, self.horizon, self.action_dim)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunk = self.sample(tensordict.get(("policy", "context")))
+        tensordict.set(("policy", "action_chunk"), chunk)
+        tensordict.set("action", chunk[:, 0])
+        return tensordict
+
+
+class CompletionHead(TensorDictModuleBase):
+    in_keys = [("policy", "context")]
+    out_keys = [("policy", "completion_logit")]
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(("policy", "completion_logit"), self.net(tensordict.get(("policy", "context"))))
+        return tensordict
+
+    @staticmethod
+    def loss(logit: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, pos_weight: float = 10.0):
+        """BCE of logits [B,1] against completion events [B,1]; events are rare, so positives weigh more."""
+        w = torch.as_tensor(pos_weight, device=logit.device)
+        err = F.binary_cross_entropy_with_logits(logit, target.float(), pos_weight=w, reduction="none").squeeze(-1)
+        if mask is None:
+            return err.mean()
+        mask = mask.to(err.dtype)
+        return (err * mask).sum() / mask.sum().clamp(min=1)

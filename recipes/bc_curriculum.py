@@ -1,0 +1,210 @@
+"""Behaviour cloning of the GaussMemory policy with a sub-task curriculum (the main job).
+
+    bash scripts/gm python recipes/bc_curriculum.py                      # default: tiny, CPU, < 20 min
+    bash scripts/gm python recipes/bc_curriculum.py --run-name hb_full --demos 240 \
+        --demo-subtasks 2,3,3,4,5 --iterations 1500 --eval-episodes 100 --eval-subtasks 3
+    bash scripts/gm python recipes/bc_curriculum.py --run-name hb_nomem --set policy.memory=False ...
+
+Top to bottom: (1) collect scripted-expert demonstrations if the dataset lacks them (resumable);
+(2) build the policy (``gm_rl.policy.make_policy``) and cache the frozen encoder's outputs per
+demonstration step; (3) train in sequence mode (``gm_rl.bc.SequenceBC``: whole episodes with the
+memory threaded through time, truncated BPTT) with a curriculum over ``num_subtasks`` (stage i
+samples episodes with at most ``curriculum[i]`` sub-tasks for its share of the iterations);
+(4) evaluate with a TorchRL ``Collector`` on fresh seeds; (5) write ``report.md`` and PNG plots.
+Everything lands in ``runs/bc_curriculum/<run-name>/``: ``config.json``, ``metrics.csv``, wandb's
+offline run, ``checkpoint.pt`` (atomic, with a sha256; a killed run resumes from it when started
+again with the same command), ``eval.json``, ``report.md``, ``*.png``.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+
+# ---- config -------------------------------------------------------------------------------
+@dataclass
+class Args:
+    run_name: str = "default"
+    env_ids: str = "GM-HiddenBin-v1"  # comma list: tasks trained together and evaluated one by one
+    preset: str = "tiny"
+    cameras: str = "three_view"
+    image_size: int = 64
+    demos: int = 16  # demonstrations per task (seed indices 0..demos-1)
+    demo_subtasks: str = "2,3"  # num_subtasks cycled over demonstrations
+    demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>
+    demo_workers: int = 2
+    curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the iterations
+    iterations: int = 40  # optimisation passes over a batch of whole episodes
+    batch_episodes: int = 4
+    tbptt: int = 16
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    seed: int = 0
+    ckpt_every: int = 10
+    eval_episodes: int = 6  # per task and sub-task count
+    eval_subtasks: str = "2,3"
+    eval_seed: int = 10_000  # evaluation seeds are disjoint from the demonstrations'
+    steps_per_subtask: int = 60  # evaluation step limit = steps_per_subtask * num_subtasks
+    wandb: bool = True  # offline mode (no server)
+    out: str = "runs/bc_curriculum"
+    overrides: list = field(default_factory=list)  # --set section.field=value (gm_rl.config)
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name, value in asdict(Args()).items():
+        flag = "--" + name.replace("_", "-")
+        if name == "overrides":
+            p.add_argument("--set", dest=name, action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                           help="config override, e.g. --set policy.memory=False --set memory.capacity=2048")
+        elif isinstance(value, bool):
+            p.add_argument(flag, default=value, action=argparse.BooleanOptionalAction)
+        else:
+            p.add_argument(flag, type=type(value), default=value)
+    return Args(**vars(p.parse_args(argv)))
+
+
+def parse_value(text: str):
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False, "none": None}.get(text.lower(), text)
+
+
+def recipe_config(args: Args):
+    """The model config: the preset, the recipe's defaults for the tiny CPU run, then ``--set``."""
+    from gm_rl.config import get_config
+
+    cfg = get_config(args.preset)
+    if args.preset == "tiny":
+        # CPU budget: a smaller memory and live set than the tiny preset's, enough for these scenes,
+        # and the visibility-aware existence so occluded objects (the cube under a lid) persist.
+        cfg = cfg.replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512, "memory.visibility_aware": True})
+    for item in args.overrides:
+        key, _, value = item.partition("=")
+        cfg = cfg.replace(**{key: parse_value(value)})
+    return cfg
+
+
+def curriculum_stage(curriculum: str, iteration: int, total: int) -> int:
+    """Max sub-tasks allowed at ``iteration`` of ``total`` under ``"k1:share1,k2:share2,..."``."""
+    stages = [(int(k), float(s)) for k, s in (part.split(":") for part in curriculum.split(","))]
+    norm = sum(s for _, s in stages)
+    edge = 0.0
+    for k, share in stages:
+        edge += share / norm * total
+        if iteration < edge:
+            return k
+    return stages[-1][0]
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import torch
+    from tqdm import tqdm
+
+    from gm_rl.bc import SequenceBC, cache_dataset, collate
+    from gm_rl.checkpoint import load_checkpoint, save_checkpoint
+    from gm_rl.config import as_dict
+    from gm_rl.data import DemoDataset, collect_demos
+    from gm_rl.policy import make_policy
+    from gm_rl import report as reporting
+
+    run = Path(args.out) / args.run_name
+    run.mkdir(parents=True, exist_ok=True)
+    cfg = recipe_config(args)
+    env_ids = [e for e in args.env_ids.split(",") if e]
+    (run / "config.json").write_text(json.dumps({"args": asdict(args), "config": as_dict(cfg)}, indent=2))
+    started = time.time()
+
+    # ---- 1. demonstrations (resumable: only missing seed indices are collected) ------------
+    datasets = {}
+    for env_id in env_ids:
+        root = Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}"
+        collect_demos(root, env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
+                      cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
+        datasets[env_id] = DemoDataset(root)
+        print(f"{env_id}: {datasets[env_id]}")
+
+    # ---- 2. policy + cached frozen-encoder outputs -----------------------------------------
+    torch.manual_seed(args.seed)
+    policy = make_policy(cfg)
+    # the frozen encoder's pixel sampling is seeded, so the cache (and a resumed run) is reproducible
+    from gm_rl.modules.gaussian_encoder import GaussianEncoder
+    from gm_rl.policy import find_module
+    find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
+    episodes, subtasks = [], []
+    for env_id, ds in datasets.items():
+        idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
+        episodes += cache_dataset(ds, policy, idx)
+        subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt)
+    print(f"policy: {sum(p.numel() for p in params):,} trainable parameters; {len(episodes)} episodes, "
+          f"{sum(e.shape[0] for e in episodes)} steps")
+
+    # ---- 3. training with the curriculum (resumes from checkpoint.pt) ----------------------
+    ckpt_path = str(run / "checkpoint.pt")
+    history, start_iter = [], 0
+    if os.path.exists(ckpt_path):
+        state = load_checkpoint(ckpt_path)
+        policy.load_state_dict(state["policy"])
+        optimizer.load_state_dict(state["optimizer"])
+        history, start_iter = state["history"], state["iteration"]
+        print(f"resumed from {ckpt_path} at iteration {start_iter}")
+    logger = reporting.open_wandb(run, args, cfg) if args.wandb else None
+    bar = tqdm(range(start_iter, args.iterations), desc="bc", initial=start_iter, total=args.iterations)
+    for it in bar:
+        stage = curriculum_stage(args.curriculum, it, args.iterations)
+        pool = [i for i, k in enumerate(subtasks) if k <= stage] or list(range(len(episodes)))
+        rng = random.Random(args.seed * 1_000_003 + it)  # batch choice depends only on (seed, iteration)
+        torch.manual_seed(args.seed * 1_000_003 + it)
+        batch = collate([episodes[i] for i in rng.choices(pool, k=args.batch_episodes)])
+        policy.train()
+        losses = trainer.step(batch)
+        row = dict(iteration=it + 1, stage=stage, steps=int(batch.get("mask").sum()), **losses)
+        history.append(row)
+        bar.set_postfix(loss=f"{losses['loss']:.3f}", act=f"{losses['action']:.3f}", k=stage)
+        if logger is not None:
+            logger.log(row, step=it + 1)
+        if (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations:
+            save_checkpoint(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), iteration=it + 1,
+                                 history=history, config=as_dict(cfg), args=asdict(args)), ckpt_path)
+            reporting.write_csv(run / "metrics.csv", history)
+    train_minutes = (time.time() - started) / 60
+
+    # ---- 4. evaluation with a TorchRL Collector --------------------------------------------
+    from gm_rl.evaluation import eval_env_factory, evaluate
+
+    results = {}
+    policy.eval()
+    for env_id in env_ids:
+        for k in [int(k) for k in args.eval_subtasks.split(",")]:
+            factory = eval_env_factory(env_id, cfg, num_subtasks=k, cameras=args.cameras, image_size=args.image_size,
+                                       seed=args.eval_seed, steps_per_subtask=args.steps_per_subtask)
+            out = evaluate(policy, factory, args.eval_episodes)
+            results[f"{env_id}/{k}"] = out
+            print(f"{env_id} with {k} sub-tasks: success {out['success_rate']:.0%} over {len(out['episodes'])} episodes")
+            if logger is not None:
+                logger.log({f"eval/{env_id}/{k}": out["success_rate"]})
+    (run / "eval.json").write_text(json.dumps(results, indent=1))
+
+    # ---- 5. report -------------------------------------------------------------------------
+    path = reporting.write_report(run, args, cfg, history, results, train_minutes, (time.time() - started) / 60)
+    if logger is not None:
+        logger.finish()
+    print(f"report: {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()
