@@ -152,7 +152,7 @@ class SequenceBC:
             torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.optimizer.step()
             for k, v in mean.items():
-                totals[k] = totals.get(k, 0.0) + float(v)
+                totals[k] = totals.get(k, 0.0) + float(v.detach())
             windows += 1
         out = {k: v / windows for k, v in totals.items()}
         out["loss"] = (out["action"] + self.cfg.policy.lambda_complete * out["complete"]

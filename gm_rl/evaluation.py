@@ -41,7 +41,7 @@ def evaluate(policy, env_factory, episodes: int, *, frames_per_batch: int = 64, 
     from torchrl.collectors import Collector
 
     collector = Collector(env_factory, policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                          postproc=_drop_memory)
+                          postproc=_drop_memory, auto_register_policy_transforms=False)
     records, trace = [], {"memory_size": [], "eta": [], "inserted": [], "pruned": [], "episode": []}
     length = 0
     bar = tqdm(total=episodes, desc="evaluating", disable=not progress)

@@ -75,7 +75,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path),
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True),
-        DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps),
+        DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
+                            p.diffusion_prediction),
         CompletionHead(d),
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
     ]

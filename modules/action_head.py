@@ -1,8 +1,9 @@
 """``DiffusionActionHead`` and ``CompletionHead``: what the backbone's context turns into.
 
 Diffusion head (paper: "decoded by a diffusion-based action head into a_t = [dp, dr, g]"; the design
-follows Diffusion Policy / CogACT): a noise-prediction MLP eps(x_k, k, context) over an action chunk
-of H steps, trained with DDPM (``diffusers.DDPMScheduler``, 100 steps, squaredcos schedule) and
+follows Diffusion Policy / CogACT): a denoising MLP f(x_k, k, context) over an action chunk of H
+steps that predicts the clean chunk (``prediction="sample"``, the default: for 7-d actions it fits
+several times faster than noise prediction in our tests) or the noise (``"epsilon"``), trained with DDPM (``diffusers.DDPMScheduler``, 100 steps, squaredcos schedule) and
 sampled with DDIM (``diffusers.DDIMScheduler``, 10 steps). Actions are in ``pd_ee_delta_pose`` units
 ([-1, 1]), so samples are clipped to that box.
 
@@ -29,8 +30,8 @@ def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([angles.sin(), angles.cos()], -1)
 
 
-class NoiseNet(nn.Module):
-    """eps(x_k [B,H*A], k [B], context [B,d]) -> [B,H*A]: residual MLP conditioned by concatenation."""
+class DenoiseNet(nn.Module):
+    """f(x_k [B,H*A], k [B], context [B,d]) -> [B,H*A]: residual MLP conditioned by concatenation."""
 
     def __init__(self, flat_dim: int, context_dim: int, hidden: int, blocks: int = 3, time_dim: int = 32):
         super().__init__()
@@ -54,27 +55,31 @@ class DiffusionActionHead(TensorDictModuleBase):
     out_keys = [("policy", "action_chunk"), "action"]
 
     def __init__(self, dim: int, horizon: int, action_dim: int = 7, hidden: int = 256,
-                 train_steps: int = 100, inference_steps: int = 10):
+                 train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample"):
         super().__init__()
         from diffusers import DDIMScheduler, DDPMScheduler
 
-        self.horizon, self.action_dim = horizon, action_dim
-        self.net = NoiseNet(horizon * action_dim, dim, hidden)
+        if prediction not in ("sample", "epsilon"):
+            raise ValueError(f"PolicyConfig.diffusion_prediction must be 'sample' or 'epsilon', got {prediction!r}")
+        self.horizon, self.action_dim, self.prediction = horizon, action_dim, prediction
+        self.net = DenoiseNet(horizon * action_dim, dim, hidden)
         kwargs = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                      prediction_type="epsilon")
+                      prediction_type=prediction)
         self.train_scheduler = DDPMScheduler(**kwargs)
         self.sample_scheduler = DDIMScheduler(**kwargs)
         self.sample_scheduler.set_timesteps(inference_steps)
         self.generator = None  # a torch.Generator makes sampling reproducible
 
     def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        """DDPM epsilon loss. context [B,d]; target chunk [B,H,A] in [-1,1]; mask [B,H] (False: padding)."""
+        """DDPM loss (on the clean chunk or the noise, ``prediction``). context [B,d]; target chunk [B,H,A]
+        in [-1,1]; mask [B,H] (False: padding)."""
         b = context.shape[0]
         x0 = target.reshape(b, -1)
         noise = torch.randn_like(x0)
         k = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (b,), device=x0.device)
         noisy = self.train_scheduler.add_noise(x0, noise, k)
-        err = (self.net(noisy, k, context) - noise).pow(2).reshape(b, self.horizon, self.action_dim).mean(-1)
+        goal = x0 if self.prediction == "sample" else noise
+        err = (self.net(noisy, k, context) - goal).pow(2).reshape(b, self.horizon, self.action_dim).mean(-1)
         if mask is None:
             return err.mean()
         mask = mask.to(err.dtype)
@@ -86,8 +91,8 @@ class DiffusionActionHead(TensorDictModuleBase):
         b = context.shape[0]
         x = torch.randn(b, self.horizon * self.action_dim, generator=self.generator, device=context.device)
         for k in self.sample_scheduler.timesteps:
-            eps = self.net(x, k.expand(b).to(context.device), context)
-            x = self.sample_scheduler.step(eps, k, x).prev_sample
+            out = self.net(x, k.expand(b).to(context.device), context)
+            x = self.sample_scheduler.step(out, k, x).prev_sample
         return x.clamp(-1.0, 1.0).reshape(b, self.horizon, self.action_dim)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

@@ -39,6 +39,7 @@ class Args:
     demo_subtasks: str = "2,3"  # num_subtasks cycled over demonstrations
     demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>
     demo_workers: int = 2
+    collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the iterations
     iterations: int = 40  # optimisation passes over a batch of whole episodes
     batch_episodes: int = 4
@@ -129,8 +130,9 @@ def main(argv=None):
     datasets = {}
     for env_id in env_ids:
         root = Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}"
-        collect_demos(root, env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
-                      cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
+        if args.collect:
+            collect_demos(root, env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
+                          cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
         datasets[env_id] = DemoDataset(root)
         print(f"{env_id}: {datasets[env_id]}")
 

@@ -1,0 +1,45 @@
+"""End to end on the real simulator: collect 2 demonstrations, train a few iterations, evaluate one
+episode through a TorchRL Collector, write the report; a second call resumes from the checkpoint."""
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.sim
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "bc_curriculum.py"
+
+
+def load_recipe():
+    spec = importlib.util.spec_from_file_location("bc_curriculum", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_tiny_end_to_end_run_and_resume(tmp_path):
+    recipe = load_recipe()
+    common = ["--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--demo-dir", str(tmp_path / "demos"),
+              "--out", str(tmp_path / "runs"), "--run-name", "t", "--image-size", "32", "--cameras", "two_view",
+              "--batch-episodes", "2", "--tbptt", "8", "--ckpt-every", "1", "--eval-episodes", "1",
+              "--eval-subtasks", "2", "--steps-per-subtask", "4", "--no-wandb",
+              "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
+    results = recipe.main(common + ["--iterations", "2"])
+    run = tmp_path / "runs" / "t"
+    assert len(results["GM-HiddenBin-v1/2"]["episodes"]) == 1
+    for name in ("report.md", "metrics.csv", "checkpoint.pt", "eval.json", "learning_curves.png", "success.png"):
+        assert (run / name).exists(), name
+    assert "GM-HiddenBin-v1" in (run / "report.md").read_text()
+    recipe.main(common + ["--iterations", "3"])  # resumes at iteration 2, trains one more
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert json.loads((run / "config.json").read_text())["config"]["memory"]["capacity"] == 256
+
+
+def test_curriculum_stages():
+    recipe = load_recipe()
+    stages = [recipe.curriculum_stage("2:0.5,5:0.25,10:0.25", i, 8) for i in range(8)]
+    assert stages == [2, 2, 2, 2, 5, 5, 10, 10]

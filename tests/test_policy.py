@@ -1,0 +1,188 @@
+"""The policy's modules, its losses and sequence-mode BC on small synthetic scenes (no simulator)."""
+import pytest
+import torch
+from tensordict import NonTensorStack, TensorDict
+
+from gm_rl.bc import SequenceBC, action_chunks, cache_episode, collate
+from gm_rl.config import as_dict, config_from_dict, get_config
+from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
+from gm_rl.memory.state import empty_memory
+from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
+from gm_rl.modules.backbone import Backbone, CausalTransformer
+from gm_rl.modules.gaussian_encoder import GaussianEncoder
+from gm_rl.modules.memory_commit import MemoryCommit, write_due
+from gm_rl.modules.proprio_encoder import ProprioEncoder
+from gm_rl.modules.text_encoder import TextEncoder
+from gm_rl.modules.visual_tokenizer import VisualTokenizer
+from gm_rl.policy import find_module, make_policy
+from scenes import scene
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return get_config("tiny").replace(**{"memory.capacity": 256, "encoder.live_gaussians": 128, "policy.horizon": 4})
+
+
+def synthetic_episode(steps=6, size=24):
+    """A [T] demo episode: a red box sliding along x under two down-looking cameras."""
+    frames = []
+    for t in range(steps):
+        x = -0.1 + 0.04 * t
+        td = scene(batch=1, views=2, size=size, boxes=((x, 0.0, 0.1, 0.08),))[0]
+        pose = torch.tensor([[x, 0.0, 0.05, 1.0, 0.0, 0.0, 0.0]])
+        td.set(("privileged", "segmentation"), td.get(("obs", "segmentation")).clone())
+        td.set(("privileged", "object_pose"), pose)
+        td.set(("obs", "proprio"), torch.randn(25))
+        td.set(("task", "subtask"), torch.tensor([int(t >= steps // 2)]))
+        td.set(("task", "subtask_done"), torch.tensor([t == steps // 2]))
+        td.set("action", torch.rand(7) * 2 - 1)
+        frames.append(td)
+    ep = torch.stack(frames)
+    ep.set(("task", "instruction"), NonTensorStack(*["push the red box"] * (steps // 2) + ["touch the red box"] * (steps - steps // 2)))
+    return ep
+
+
+def test_action_chunks_and_collate_masks():
+    actions = torch.arange(5.0).unsqueeze(-1).expand(5, 7)
+    chunks, mask = action_chunks(actions, 3)
+    assert chunks.shape == (5, 3, 7) and chunks[3, :, 0].tolist() == [3, 4, 4]
+    assert mask[3].tolist() == [True, True, False]
+    a = TensorDict({"x": torch.ones(2), "mask": torch.ones(2, dtype=torch.bool)}, [2])
+    b = TensorDict({"x": torch.ones(4), "mask": torch.ones(4, dtype=torch.bool)}, [4])
+    batch = collate([a, b])
+    assert batch.shape == (2, 4) and batch["mask"].sum(-1).tolist() == [2, 4]
+
+
+def test_visual_and_proprio_tokens_shapes_and_errors(cfg):
+    td = scene(batch=2, views=3, size=32)
+    td.set(("obs", "proprio"), torch.randn(2, 25))
+    VisualTokenizer(64, grid=2)(td)
+    assert td["policy", "z_2d"].shape == (2, 3 * 4, 64)
+    ProprioEncoder(25, 64)(td)
+    assert td["policy", "z_s"].shape == (2, 1, 64)
+    with pytest.raises(ValueError, match="proprio"):
+        ProprioEncoder(30, 64)(td)
+    with pytest.raises(ValueError, match="visual"):
+        VisualTokenizer(64, backend="resnet")
+
+
+def test_backbone_is_causal_and_reads_all_streams():
+    core = CausalTransformer(32, 2, 4)
+    x = torch.randn(2, 6, 32)
+    y = core(x)
+    x2 = x.clone()
+    x2[:, 4] += 1.0
+    torch.testing.assert_close(core(x2)[:, :4], y[:, :4])
+    bb = Backbone(32, 384, core)
+    td = TensorDict({"uma": {"z_mem": torch.randn(2, 8, 32)}, "policy": {"z_2d": torch.randn(2, 4, 32),
+                     "z_s": torch.randn(2, 1, 32)}, "task": {"text_embedding": torch.randn(2, 384)}}, [2])
+    ctx = bb(td.clone())["policy", "context"]
+    td["uma", "z_mem"] += 1.0
+    assert ctx.shape == (2, 32) and not torch.allclose(ctx, bb(td)["policy", "context"])
+
+
+def test_diffusion_head_samples_in_range_and_learns_a_fixed_chunk():
+    torch.manual_seed(0)
+    head = DiffusionActionHead(16, horizon=4, hidden=64, train_steps=100, inference_steps=10)
+    ctx = torch.randn(8, 16)
+    td = head(TensorDict({"policy": {"context": ctx}}, [8]))
+    assert td["policy", "action_chunk"].shape == (8, 4, 7) and td["action"].abs().max() <= 1.0
+    target = torch.tensor([0.5, -0.5, 0.2, 0.0, 0.0, 0.0, 1.0]).expand(8, 4, 7)
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        head.loss(ctx, target).backward()
+        opt.step()
+    head.generator = torch.Generator().manual_seed(0)
+    sample = head.sample(ctx)
+    assert (sample - target).abs().mean() < 0.05
+
+
+def test_completion_loss_weights_rare_events():
+    logit = torch.zeros(4, 1)
+    target = torch.tensor([[1.0], [0.0], [0.0], [0.0]])
+    assert CompletionHead.loss(logit, target, pos_weight=10.0) > CompletionHead.loss(logit, target, pos_weight=1.0)
+
+
+def test_memory_commit_every_k_and_at_events_and_off(cfg):
+    assert write_due(torch.tensor([0, 1, 2, 3]), torch.tensor([False, True, False, False]), 2).tolist() == [True, True, True, False]
+    spec = cfg.memory.spec()
+    old, new = empty_memory(spec, 2), empty_memory(spec, 2)
+    new["valid"][:, :5] = True
+    keys = [("memory", *((k,) if isinstance(k, str) else k)) for k in old.keys(True, True)]
+    td = TensorDict({"memory": old, "next": {"memory": new}, "step_count": torch.tensor([[1], [2]]),
+                     "policy": {"completion_logit": torch.tensor([[3.0], [-3.0]])}}, [2])
+    out = MemoryCommit(keys, every=2)(td.clone())
+    assert out["uma", "written"].flatten().tolist() == [True, True]
+    assert out["uma", "memory_size"].flatten().tolist() == [5, 5]
+    out = MemoryCommit(keys, every=4)(td.clone())
+    assert out["uma", "written"].flatten().tolist() == [True, False]  # env 0 by its completion event
+    out = MemoryCommit(keys, every=1, enabled=False)(td.clone())
+    assert not out["next", "memory", "valid"].any()
+
+
+def test_update_and_temporal_losses():
+    spec = get_config("tiny").memory.spec()
+    mem = empty_memory(spec.__class__(capacity=4, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = True
+    mem["label", "body_id"] = torch.tensor([[1, 1, 0, -1]])
+    mem["label", "body_coords"] = torch.tensor([[[0.0, 0, 0], [0.01, 0, 0], [0.3, 0.3, 0.0], [0.0, 0, 0]]])
+    pose = torch.tensor([[[0.2, 0.0, 0.05, 1.0, 0, 0, 0]]])
+    mem["mean"] = torch.tensor([[[0.2, 0.0, 0.05], [0.21, 0.0, 0.05], [0.3, 0.3, 0.0], [9.0, 9.0, 9.0]]])
+    moved = torch.tensor([[True]])
+    assert update_loss(mem, pose, moved) < 1e-6  # perfect memory; the robot slot carries no target
+    off = mem.clone()
+    off["mean"][:, 0, 0] += 0.1
+    assert update_loss(off, pose, moved) > update_loss(off, pose, ~moved) > 0  # moved bodies weigh more
+    static = static_bodies(pose, pose)
+    assert temporal_loss(off, mem, static) > 0 and temporal_loss(mem, mem, static) == 0
+    assert moved_bodies(torch.cat([pose, pose + 0.1])).tolist() == [True]
+
+
+def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    batch = collate([cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)] * 2)
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3), tbptt=3)
+
+    def loss():
+        torch.manual_seed(2)  # the diffusion noise and timesteps the steps train on: a fixed batch
+        with torch.no_grad():
+            memory, total = empty_memory(cfg.memory.spec(), 2), 0.0
+            for t in range(batch.shape[1]):
+                td = batch[:, t].clone(False).set("memory", memory).set("step_count", torch.full((2, 1), t))
+                losses, memory = trainer.step_losses(trainer.forward_step(td), memory, td["privileged", "object_pose"])
+                total += float(trainer.weighted(losses))
+        return total
+
+    before = loss()
+    for _ in range(3):
+        torch.manual_seed(2)
+        trainer.step(batch)
+    assert loss() < before
+
+
+def test_policy_never_reads_privileged(cfg):
+    policy = make_policy(cfg)
+    assert not [k for k in policy.in_keys if (k[0] if isinstance(k, tuple) else k) == "privileged"]
+
+
+def test_config_round_trip_and_unknown_field(cfg):
+    assert as_dict(config_from_dict(as_dict(cfg))) == as_dict(cfg)
+    with pytest.raises(KeyError, match="policy.nope"):
+        config_from_dict({"policy": {"nope": 1}})
+
+
+def test_hf_backbone_policy_runs_a_step(cfg):
+    policy = make_policy(cfg.replace(**{"policy.backbone": "hf"}))
+    td = scene(batch=1, views=2, size=24)
+    td.set(("obs", "proprio"), torch.randn(1, 25))
+    td.set(("task", "instruction"), NonTensorStack("touch the red box"))
+    td.set(("task", "subtask"), torch.zeros(1, 1, dtype=torch.int64))
+    td.set("step_count", torch.zeros(1, 1, dtype=torch.int64))
+    td.set("memory", empty_memory(cfg.memory.spec(), 1))
+    with torch.no_grad():
+        out = policy(td)
+    assert out["action"].shape == (1, 7) and out["next", "memory", "valid"].any()
