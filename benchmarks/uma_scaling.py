@@ -7,8 +7,9 @@ For each N: the time of one GaussianMemory step (tokenize memory, L UMA layers, 
 to N=32K, and the fraction of this machine's measured float32 matmul rate the step reaches,
 counting the FLOPs of the dominant terms (per layer: K/V projections 2*N*d*2d, attention
 2*2*(N_o+K)*N*d; the memory tokenizer 2*N*(in*d + d*d) + PE projections).
-Then, at the tiny preset, one full policy memory step (encoder + text + read queries + UMA
-read/write) against the three-camera env step it follows, interleaved (target ratio <= 1.0).
+Then, at the tiny preset, one full policy step (``make_policy``: encoder, text, read queries, UMA
+read/write, 2D tokens, backbone, 10 DDIM steps of the action head, completion head) against the
+three-camera env step it follows, interleaved (target ratio <= 1.0).
 """
 import argparse
 import time
@@ -103,16 +104,12 @@ def main():
 
 
 def policy_vs_env(steps=8):
-    import sys
-
-    sys.path.insert(0, "tests")
-    from test_memory_env import untrained_policy
-
     from gm_rl.envs import make_env
+    from gm_rl.policy import make_policy
 
     cfg = get_config("tiny")
-    env = make_env("PickCube-v1", cameras="three_view", image_size=128, memory=cfg, seed=0)
-    policy = untrained_policy(cfg).eval()
+    env = make_env("GM-HiddenBin-v1", cameras="three_view", image_size=128, memory=cfg, seed=0)
+    policy = make_policy(cfg, env).eval()  # the whole policy: encoder, UMA read/write, backbone, DDIM head
     td = env.reset()
     t_policy = t_env = 0.0
     with torch.no_grad():
@@ -125,7 +122,7 @@ def policy_vs_env(steps=8):
             if i >= 2:  # warm-up
                 t_policy += b - a
                 t_env += c - b
-    print(f"tiny policy memory step {1000 * t_policy / steps:.0f} ms vs three_view 128x128 env step "
+    print(f"tiny policy step {1000 * t_policy / steps:.0f} ms vs three_view 128x128 env step "
           f"{1000 * t_env / steps:.0f} ms: ratio {t_policy / t_env:.2f} (target <= 1.0)")
 
 

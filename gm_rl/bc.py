@@ -160,6 +160,11 @@ class SequenceBC:
         return out
 
 
+def fit_normalizers(policy, episodes: list) -> None:
+    """Set the policy's input statistics from cached training episodes (proprio standardisation)."""
+    find_module(policy, ProprioEncoder).set_statistics(torch.cat([e.get(("obs", "proprio")) for e in episodes]))
+
+
 def cache_dataset(dataset, policy, indices=None, progress: bool = True) -> list:
     """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i]."""
     encoder = find_module(policy, GaussianEncoder)

@@ -80,6 +80,7 @@ class PolicyConfig:
     head_hidden: int = 256
     diffusion_steps: int = 100  # DDPM training steps (squaredcos_cap_v2)
     inference_steps: int = 10  # DDIM steps at inference
+    noise_samples: int = 4  # diffusion-loss noise draws per training context
     diffusion_prediction: str = "sample"  # the denoiser predicts the clean chunk ("sample") or the noise ("epsilon")
     write_every: int = 1  # k: write the memory every k steps and at completion events
     completion_source: str = "predicted"  # "predicted" (the completion head) | "env" (ground-truth event)

@@ -76,7 +76,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True),
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
-                            p.diffusion_prediction),
+                            p.diffusion_prediction, p.noise_samples),
         CompletionHead(d),
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
     ]

@@ -55,13 +55,14 @@ class DiffusionActionHead(TensorDictModuleBase):
     out_keys = [("policy", "action_chunk"), "action"]
 
     def __init__(self, dim: int, horizon: int, action_dim: int = 7, hidden: int = 256,
-                 train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample"):
+                 train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample", noise_samples: int = 1):
         super().__init__()
         from diffusers import DDIMScheduler, DDPMScheduler
 
         if prediction not in ("sample", "epsilon"):
             raise ValueError(f"PolicyConfig.diffusion_prediction must be 'sample' or 'epsilon', got {prediction!r}")
         self.horizon, self.action_dim, self.prediction = horizon, action_dim, prediction
+        self.noise_samples = noise_samples
         self.net = DenoiseNet(horizon * action_dim, dim, hidden)
         kwargs = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
                       prediction_type=prediction)
@@ -73,6 +74,10 @@ class DiffusionActionHead(TensorDictModuleBase):
     def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """DDPM loss (on the clean chunk or the noise, ``prediction``). context [B,d]; target chunk [B,H,A]
         in [-1,1]; mask [B,H] (False: padding)."""
+        if self.noise_samples > 1:  # several noise draws per context: a cheap, lower-variance gradient
+            n = self.noise_samples
+            context, target = context.repeat(n, 1), target.repeat(n, 1, 1)
+            mask = None if mask is None else mask.repeat(n, 1)
         b = context.shape[0]
         x0 = target.reshape(b, -1)
         noise = torch.randn_like(x0)

@@ -43,8 +43,8 @@ class Args:
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the iterations
     iterations: int = 40  # optimisation passes over a batch of whole episodes
     batch_episodes: int = 4
-    tbptt: int = 16
-    lr: float = 3e-4
+    tbptt: int = 8
+    lr: float = 1e-3
     weight_decay: float = 1e-4
     seed: int = 0
     ckpt_every: int = 10
@@ -112,7 +112,7 @@ def main(argv=None):
     import torch
     from tqdm import tqdm
 
-    from gm_rl.bc import SequenceBC, cache_dataset, collate
+    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict
     from gm_rl.data import DemoDataset, collect_demos
@@ -148,6 +148,7 @@ def main(argv=None):
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
         episodes += cache_dataset(ds, policy, idx)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
+    fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt)

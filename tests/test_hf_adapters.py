@@ -107,3 +107,15 @@ def test_clip_text(tmp_path):
     again = embed_clip_text(tokenizer, model, ["pick the cube"])
     torch.testing.assert_close(again[0], emb[0], atol=1e-5, rtol=1e-5)
     assert not torch.allclose(emb[0], emb[1])
+
+
+def test_text_encoder_uses_a_local_clip_folder(tmp_path):
+    from gm_rl.modules.text_encoder import TextEncoder
+
+    _save_tiny_clip(tmp_path)
+    enc = TextEncoder(str(tmp_path))
+    emb = enc.embed(["touch the red lid", "touch the red lid", "put the cube in the bin"])
+    assert emb.shape == (3, enc.dim)
+    torch.testing.assert_close(emb[0], emb[1])
+    with pytest.raises(FileNotFoundError, match="nope"):
+        TextEncoder(str(tmp_path / "nope")).embed(["x"])

@@ -1,0 +1,66 @@
+"""Evaluate a trained BC checkpoint on a task with a TorchRL Collector.
+
+    bash scripts/gm python recipes/evaluate.py runs/bc_curriculum/default/checkpoint.pt \
+        --env-id GM-HiddenBin-v1 --num-subtasks 3 --episodes 100
+
+The policy is rebuilt from the config stored in the checkpoint (``make_policy``) and its weights
+are loaded after the checksum is verified. Results go to ``--out`` (default: next to the
+checkpoint, ``eval_<env>_<k>.json``) and are printed as a table row.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    p.add_argument("--env-id", default="GM-HiddenBin-v1")
+    p.add_argument("--num-subtasks", type=int, default=3)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=10_000, help="evaluation seed (demonstrations use 0..N-1)")
+    p.add_argument("--steps-per-subtask", type=int, default=60)
+    p.add_argument("--cameras", default=None, help="default: the rig the checkpoint was trained with")
+    p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--out", default=None)
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import torch
+
+    from gm_rl.checkpoint import load_checkpoint
+    from gm_rl.config import config_from_dict
+    from gm_rl.evaluation import eval_env_factory, evaluate
+    from gm_rl.policy import make_policy
+
+    state = load_checkpoint(args.checkpoint)
+    cfg = config_from_dict(state["config"])
+    trained = state.get("args", {})
+    cameras = args.cameras or trained.get("cameras", "three_view")
+    size = args.image_size or trained.get("image_size", 64)
+    policy = make_policy(cfg)
+    policy.load_state_dict(state["policy"])
+    policy.eval()
+    torch.manual_seed(args.seed)
+    factory = eval_env_factory(args.env_id, cfg, num_subtasks=args.num_subtasks, cameras=cameras, image_size=size,
+                               seed=args.seed, steps_per_subtask=args.steps_per_subtask)
+    start = time.time()
+    out = evaluate(policy, factory, args.episodes)
+    out.update(checkpoint=str(args.checkpoint), iteration=state.get("iteration"), env_id=args.env_id,
+               num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
+               memory=cfg.policy.memory)
+    path = Path(args.out or Path(args.checkpoint).parent / f"eval_{args.env_id}_{args.num_subtasks}.json")
+    path.write_text(json.dumps(out, indent=1))
+    print(f"| {args.env_id} | {args.num_subtasks} | memory {'on' if cfg.policy.memory else 'off'} | "
+          f"{100 * out['success_rate']:.0f}% | {len(out['episodes'])} episodes | iteration {out['iteration']} |")
+    print(f"written {path}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
