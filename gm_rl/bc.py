@@ -24,7 +24,7 @@ from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.backbone import Backbone
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
-from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
 from gm_rl.modules.text_encoder import TextEncoder
@@ -101,6 +101,7 @@ class SequenceBC:
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
         for module in (self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion):
             td = module(td)
         return td

@@ -83,7 +83,8 @@ class PolicyConfig:
     noise_samples: int = 4  # diffusion-loss noise draws per training context
     diffusion_prediction: str = "sample"  # the denoiser predicts the clean chunk ("sample") or the noise ("epsilon")
     write_every: int = 1  # k: write the memory every k steps and at completion events
-    completion_source: str = "predicted"  # "predicted" (the completion head) | "env" (ground-truth event)
+    completion_source: str = "predicted"  # memory writes at "predicted" (the completion head) | "env" (ground-truth) events
+    subtask_source: str = "predicted"  # tau: "predicted" (SubtaskTracker, advanced by the head) | "env" (("task","subtask"))
     lambda_complete: float = 1.0  # paper: lambda_c = 1.0, lambda_t = 0.1, lambda_u = 0.5
     lambda_temporal: float = 0.1
     lambda_update: float = 0.5

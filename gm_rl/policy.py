@@ -13,6 +13,7 @@ Order (each a TensorDictModule reading and writing named keys):
     DiffusionActionHead                context -> ("policy","action_chunk"), "action"
     CompletionHead                     context -> ("policy","completion_logit")
     MemoryCommit                       keeps the write every k steps and at completion events
+    [SubtaskTracker]                   tau += 1 on a predicted completion (subtask_source="predicted")
 
 With ``config.policy.memory = False`` the same modules run but no write lands, so the memory stays
 empty and UMA reads only the current frame's tokens (the paper's "w/o memory" row with the same
@@ -29,9 +30,10 @@ from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.backbone import Backbone, CausalTransformer
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
-from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import MemoryCommit
 from gm_rl.modules.proprio_encoder import ProprioEncoder
+from gm_rl.modules.subtask_tracker import SubtaskTracker
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
 
@@ -66,11 +68,14 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         proprio_dim = proprio_dim_of(env)
         if config.policy.memory and ("memory", "mean") not in env.observation_spec.keys(True, True):
             raise KeyError("the env carries no ('memory', ...) keys: build it with make_env(..., memory=config)")
+    if p.subtask_source not in ("predicted", "env"):
+        raise ValueError(f"PolicyConfig.subtask_source must be 'predicted' or 'env', got {p.subtask_source!r}")
+    tau = SUBTASK if p.subtask_source == "predicted" else ("task", "subtask")
     encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
-    memory = GaussianMemory(config)
+    memory = GaussianMemory(config, tau)
     modules = [encoder] + ([GaussianLabeler()] if labels else []) + [
         TextEncoder(p.text_path),
-        ReadQueries(config),
+        ReadQueries(config, tau),
         memory,
         VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path),
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
@@ -79,7 +84,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                             p.diffusion_prediction, p.noise_samples),
         CompletionHead(d),
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
-    ]
+    ] + ([SubtaskTracker()] if p.subtask_source == "predicted" else [])
     policy = TensorDictSequential(*modules)
     policy.config = config
     return policy

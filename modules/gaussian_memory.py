@@ -8,7 +8,7 @@ memory to ``("next", "memory", ...)``; ``make_tensordict_primer()`` registers th
 Keys (batch dims [B]; one batch dim, as in a rollout step):
 - reads ``("live", ...)``, ``("objects", ...)`` (from ``GaussianEncoder``), ``("memory", ...)``,
   ``("uma", "read_queries")`` [B,K,d], ``"step_count"`` [B,1] (TorchRL ``StepCounter``),
-  ``("task", "subtask")`` [B,1]; optionally ``"write_memory"`` [B,1] bool (default: write every
+  the sub-task index tau [B,1] (``subtask_key``: ``("task","subtask")`` or ``("policy","subtask")``); optionally ``"write_memory"`` [B,1] bool (default: write every
   step) and, for the visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
 - writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
   ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
@@ -20,7 +20,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import Composite
+from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from gm_rl.config import Config
@@ -34,29 +34,39 @@ from gm_rl.modules.uma import UnifiedMemoryAttention
 IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
 
 
+SUBTASK = ("policy", "subtask")  # the policy's own sub-task index tau (SubtaskTracker)
+COMPLETED = ("policy", "completed")  # whether its completion head fired at the previous step
+
+
 def memory_primer(cfg: Config) -> TensorDictPrimer:
-    """A ``TensorDictPrimer`` holding an empty memory of ``cfg.memory`` under ``("memory", ...)``."""
+    """A ``TensorDictPrimer`` of the policy's recurrent state, zero at reset: an empty memory of
+    ``cfg.memory`` under ``("memory", ...)`` and the sub-task tracker's ``("policy","subtask")``
+    int64 [1] and ``("policy","completed")`` bool [1]."""
     spec = cfg.memory.spec()
     leaves = memory_specs(spec, ())
     defaults = {}
     for key, value in empty_slot_values(spec).items():
         scalar = torch.as_tensor(value).flatten()[0].item()  # every free-slot value is constant per key,
         defaults[("memory", *((key,) if isinstance(key, str) else key))] = float(scalar)  # except quat (see tokens)
-    return TensorDictPrimer(Composite(memory=leaves), default_value=defaults, expand_specs=True)
+    tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
+    defaults.update({SUBTASK: 0, COMPLETED: 0})
+    return TensorDictPrimer(Composite(memory=leaves, policy=tracker), default_value=defaults, expand_specs=True)
 
 
 class ReadQueries(TensorDictModuleBase):
     """q_k^read = q_k^learn + Proj_L(TextEnc(L)) + Proj_tau(PE_T(tau))  (eq. read_query).
 
-    Reads ``("task","text_embedding")`` [B, text_dim] and ``("task","subtask")`` [B, 1]; writes
+    Reads ``("task","text_embedding")`` [B, text_dim] and tau [B, 1] from ``subtask_key``
+    (``("policy","subtask")``, the policy's own index, or ``("task","subtask")``, the env's); writes
     ``("uma","read_queries")`` [B, K, d].
     """
 
-    in_keys = [("task", "text_embedding"), ("task", "subtask")]
     out_keys = [("uma", "read_queries")]
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, subtask_key=("task", "subtask")):
         super().__init__()
+        self.subtask_key = subtask_key
+        self.in_keys = [("task", "text_embedding"), subtask_key]
         d, mem = cfg.uma.dim, cfg.memory
         self.mem = mem
         self.learned = nn.Parameter(torch.randn(cfg.uma.num_read, d) * 0.02)
@@ -65,7 +75,7 @@ class ReadQueries(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         text = tensordict.get(("task", "text_embedding"))
-        tau = tensordict.get(("task", "subtask")).squeeze(-1)
+        tau = tensordict.get(self.subtask_key).squeeze(-1)
         tau_encoding = pe_time(tau, 2 * self.mem.time_bands, self.mem.t_max).to(text.dtype)
         queries = self.learned + (self.proj_text(text) + self.proj_tau(tau_encoding)).unsqueeze(-2)
         tensordict.set(("uma", "read_queries"), queries)
@@ -75,9 +85,10 @@ class ReadQueries(TensorDictModuleBase):
 class GaussianMemory(TensorDictModuleBase):
     """Tokenize live and memory Gaussians, run UMA, and write the memory (see module docstring)."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, subtask_key=("task", "subtask")):
         super().__init__()
         self.cfg = cfg
+        self.subtask_key = subtask_key
         d, mem = cfg.uma.dim, cfg.memory
         time_dim = 2 * mem.time_bands
         self.tokenizer = GaussianTokenizer(mem, d)
@@ -89,7 +100,7 @@ class GaussianMemory(TensorDictModuleBase):
         self.mem_keys = [("memory", *((k,) if isinstance(k, str) else k)) for k in memory_keys(spec)]
         live = [("live", k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature", "valid", "group")]
         objects = [("objects", k) for k in ("centroid", "mask")]
-        self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", ("task", "subtask")]
+        self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
         self.out_keys = [("uma", k) for k in ("z_mem", "match", "eta", "p_new", "inserted", "pruned")] + [
             ("next", *k) for k in self.mem_keys
         ]
@@ -115,7 +126,7 @@ class GaussianMemory(TensorDictModuleBase):
         live = tensordict.get("live")
         memory = tensordict.get("memory")
         t = tensordict.get("step_count").reshape(-1).long()
-        subtask = tensordict.get(("task", "subtask")).reshape(-1).long()
+        subtask = tensordict.get(self.subtask_key).reshape(-1).long()
         n_o = self.cfg.encoder.max_objects
         obs_mask = tensordict.get(("objects", "mask"))
         centroid = tensordict.get(("objects", "centroid"))
