@@ -8,8 +8,9 @@ memory to ``("next", "memory", ...)``; ``make_tensordict_primer()`` registers th
 Keys (batch dims [B]; one batch dim, as in a rollout step):
 - reads ``("live", ...)``, ``("objects", ...)`` (from ``GaussianEncoder``), ``("memory", ...)``,
   ``("uma", "read_queries")`` [B,K,d], ``"step_count"`` [B,1] (TorchRL ``StepCounter``),
-  the sub-task index tau [B,1] (``subtask_key``: ``("task","subtask")`` or ``("policy","subtask")``); optionally ``"write_memory"`` [B,1] bool (default: write every
-  step) and, for the visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
+  the sub-task index tau [B,1] (``subtask_key``: ``("task","subtask")`` or ``("policy","subtask")``);
+  optionally ``"write_memory"`` [B,1] bool (default: write every step) and, for the
+  visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
 - writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
   ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
   ``("next", "memory", ...)``.

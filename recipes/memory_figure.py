@@ -2,7 +2,7 @@
 from the front camera, the eta heatmap, and the memory size with inserts and prunes per step.
 
     python recipes/memory_figure.py                                  # GM-PutBack-v1, expert actions
-    python recipes/memory_figure.py --env-id GM-HiddenBin-v1 --checkpoint runs/bc/policy.pt
+    python recipes/memory_figure.py --env-id GM-HiddenBin-v1 --checkpoint runs/bc_curriculum/hb_full/checkpoint.pt
 
 The task's scripted expert drives the robot while the memory modules (encoder, UMA read/write)
 run on every step, so the memory is built from a real, successful episode. Without
@@ -22,7 +22,8 @@ parser.add_argument("--num-subtasks", type=int, default=2)
 parser.add_argument("--image-size", type=int, default=96)
 parser.add_argument("--seed", type=int, default=0)
 parser.add_argument("--preset", default="tiny")
-parser.add_argument("--checkpoint", default=None, help="state dict with a 'memory' entry for the memory modules")
+parser.add_argument("--checkpoint", default=None,
+                    help="a bc_curriculum checkpoint (its config and trained memory modules), or a state dict with a 'memory' entry")
 parser.add_argument("--encoder", default=None, help="pre-trained encoder (recipes/pretrain_encoder.py output)")
 parser.add_argument("--out", default="docs")
 args = parser.parse_args()
@@ -40,16 +41,25 @@ from gm_rl.plots import save_png  # noqa: E402
 from gm_rl.render import render_memory  # noqa: E402
 
 torch.manual_seed(args.seed)
-cfg = get_config(args.preset)
+state = load_checkpoint(args.checkpoint) if args.checkpoint else None
+if state is not None and "policy" in state:  # a bc_curriculum checkpoint: its config and trained modules
+    from gm_rl.config import config_from_dict
+    from gm_rl.policy import find_module, make_policy
+
+    cfg = config_from_dict(state["config"]).replace(**{"policy.subtask_source": "env"})  # the expert drives
+    trained = make_policy(cfg)
+    trained.load_state_dict(state["policy"])
+    parts = [find_module(trained, c) for c in (GaussianEncoder, TextEncoder, ReadQueries, GaussianMemory)]
+else:
+    cfg = get_config(args.preset)
+    parts = [GaussianEncoder(cfg.encoder, cfg.memory.feature_dim), TextEncoder(), ReadQueries(cfg), GaussianMemory(cfg)]
+    if state is not None:
+        TensorDictSequential(*parts).load_state_dict(state["memory"], strict=False)
+if args.encoder:
+    parts[0].load_state_dict(load_checkpoint(args.encoder)["encoder"])
 env = make_env(args.env_id, cameras="three_view", image_size=args.image_size, memory=cfg, seed=args.seed,
                num_subtasks=args.num_subtasks)
-memory_modules = TensorDictSequential(
-    GaussianEncoder(cfg.encoder, cfg.memory.feature_dim), GaussianLabeler(), TextEncoder(), ReadQueries(cfg), GaussianMemory(cfg)
-)
-if args.encoder:
-    memory_modules[0].load_state_dict(load_checkpoint(args.encoder)["encoder"])
-if args.checkpoint:
-    memory_modules.load_state_dict(load_checkpoint(args.checkpoint)["memory"], strict=False)
+memory_modules = TensorDictSequential(parts[0], GaussianLabeler(), *parts[1:])
 policy = TensorDictSequential(memory_modules, make_expert(env))
 
 with torch.no_grad():
