@@ -14,7 +14,7 @@ padding past an episode's end).
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss

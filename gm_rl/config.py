@@ -157,3 +157,23 @@ def config_from_dict(data: dict) -> Config:
                 raise KeyError(f"unknown config field {section}.{key}")
             setattr(target, key, tuple(value) if isinstance(getattr(target, key), tuple) else value)
     return cfg
+
+
+def parse_value(text: str):
+    """A command-line value: int, float, true/false/none, else the string."""
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    return {"true": True, "false": False, "none": None}.get(text.lower(), text)
+
+
+def apply_overrides(cfg: Config, items: list) -> Config:
+    """``cfg`` with ``["section.field=value", ...]`` applied (``--set`` flags of the recipes)."""
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"a config override is section.field=value, got {item!r}")
+        cfg = cfg.replace(**{key: parse_value(value)})
+    return cfg

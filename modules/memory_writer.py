@@ -23,7 +23,7 @@ max_k A_jk scaled by the live count (``"max"``).
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torch import nn
 
 from gm_rl.config import MemoryConfig

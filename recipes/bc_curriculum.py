@@ -18,7 +18,6 @@ again with the same command), ``eval.json``, ``report.md``, ``*.png``.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import random
@@ -71,28 +70,16 @@ def parse_args(argv=None) -> Args:
     return Args(**vars(p.parse_args(argv)))
 
 
-def parse_value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return {"true": True, "false": False, "none": None}.get(text.lower(), text)
-
-
 def recipe_config(args: Args):
     """The model config: the preset, the recipe's defaults for the tiny CPU run, then ``--set``."""
-    from gm_rl.config import get_config
+    from gm_rl.config import apply_overrides, get_config
 
     cfg = get_config(args.preset)
     if args.preset == "tiny":
         # CPU budget: a smaller memory and live set than the tiny preset's, enough for these scenes,
         # and the visibility-aware existence so occluded objects (the cube under a lid) persist.
         cfg = cfg.replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512, "memory.visibility_aware": True})
-    for item in args.overrides:
-        key, _, value = item.partition("=")
-        cfg = cfg.replace(**{key: parse_value(value)})
-    return cfg
+    return apply_overrides(cfg, args.overrides)
 
 
 def curriculum_stage(curriculum: str, iteration: int, total: int) -> int:

@@ -26,6 +26,8 @@ def parse_args(argv=None):
     p.add_argument("--cameras", default=None, help="default: the rig the checkpoint was trained with")
     p.add_argument("--image-size", type=int, default=None)
     p.add_argument("--out", default=None)
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="config override at evaluation, e.g. --set policy.subtask_source=env")
     return p.parse_args(argv)
 
 
@@ -34,12 +36,12 @@ def main(argv=None):
     import torch
 
     from gm_rl.checkpoint import load_checkpoint
-    from gm_rl.config import config_from_dict
+    from gm_rl.config import apply_overrides, config_from_dict
     from gm_rl.evaluation import eval_env_factory, evaluate
     from gm_rl.policy import make_policy
 
     state = load_checkpoint(args.checkpoint)
-    cfg = config_from_dict(state["config"])
+    cfg = apply_overrides(config_from_dict(state["config"]), args.overrides)
     trained = state.get("args", {})
     cameras = args.cameras or trained.get("cameras", "three_view")
     size = args.image_size or trained.get("image_size", 64)
@@ -53,7 +55,7 @@ def main(argv=None):
     out = evaluate(policy, factory, args.episodes)
     out.update(checkpoint=str(args.checkpoint), iteration=state.get("iteration"), env_id=args.env_id,
                num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
-               memory=cfg.policy.memory)
+               memory=cfg.policy.memory, overrides=args.overrides)
     path = Path(args.out or Path(args.checkpoint).parent / f"eval_{args.env_id}_{args.num_subtasks}.json")
     path.write_text(json.dumps(out, indent=1))
     print(f"| {args.env_id} | {args.num_subtasks} | memory {'on' if cfg.policy.memory else 'off'} | "

@@ -52,6 +52,7 @@ __all__ = [
     "reset_slots",
     "insert",
     "update_positions",
+    "where_batch",
     "update_existence",
     "prune",
     "cap",
