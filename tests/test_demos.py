@@ -207,3 +207,32 @@ def test_spawned_workers(tmp_path):
     root = tmp_path / "ds"
     summary = collect(root, 3, workers=2, policy_factory=random_policy)
     assert summary["written"] == 3 and DemoDataset(root).indices == [0, 1, 2]
+
+
+def test_worker_exits_when_its_parent_is_killed(tmp_path):
+    """SIGKILL of the collecting process must not leave an orphan worker collecting on its own."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import psutil
+
+    code = (f"from gm_rl.data import collect_demos, random_policy; collect_demos({str(tmp_path / 'ds')!r}, "
+            "'PickCube-v1', 500, workers=1, policy_factory=random_policy, only_success=False, "
+            "max_episode_steps=3, cameras='single', image_size=16, progress=False)")
+    parent = subprocess.Popen([sys.executable, "-c", code], env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (tmp_path / "ds" / "episodes").exists():
+            time.sleep(0.5)  # the worker has started collecting
+        workers = psutil.Process(parent.pid).children(recursive=True)
+        assert workers, "no worker process was spawned"
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    gone, alive = psutil.wait_procs(workers, timeout=20)
+    for p in alive:
+        p.kill()
+    assert not [p for p in alive if "spawn_main" in " ".join(p.cmdline())]

@@ -173,6 +173,12 @@ def test_config_round_trip_and_unknown_field(cfg):
     assert as_dict(config_from_dict(as_dict(cfg))) == as_dict(cfg)
     with pytest.raises(KeyError, match="policy.nope"):
         config_from_dict({"policy": {"nope": 1}})
+    from gm_rl.config import apply_overrides
+
+    out = apply_overrides(cfg, ["policy.memory=false", "memory.capacity=128", "policy.backbone_path=none"])
+    assert out.policy.memory is False and out.memory.capacity == 128 and out.policy.backbone_path is None
+    with pytest.raises(ValueError, match="section.field=value"):
+        apply_overrides(cfg, ["policy.memory"])
 
 
 def test_hf_backbone_policy_runs_a_step(cfg):

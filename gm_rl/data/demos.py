@@ -549,11 +549,26 @@ def run_worker(config: dict, indices: list, report) -> None:
             env.close()
 
 
+def _exit_with_parent(parent: int, period: float = 2.0) -> None:
+    """Exit this worker when its parent dies: a parent killed by a signal never runs the
+    ``finally`` that terminates its workers, and an orphan would keep collecting (and competing for
+    the CPU) for hours."""
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)  # the episode in progress is in a .tmp directory, never read, cleaned on resume
+
+    threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
+
+
 def _worker_main(config: dict, indices: list, queue) -> None:
     """Entry point of a spawned worker: results and any traceback go back through ``queue``."""
     import traceback
 
     torch.set_num_threads(1)
+    _exit_with_parent(os.getppid())
     try:
         run_worker(config, indices, lambda r: queue.put(("result", r)))
         queue.put(("finished", None))
