@@ -115,7 +115,8 @@ def plot_trace(results: dict, key: str, ylabel: str, path: Path, episodes: int =
     return path
 
 
-def write_report(run: Path, args, cfg, history: list, results: dict, train_minutes: float, total_minutes: float) -> Path:
+def write_report(run: Path, args, cfg, history: list, results: dict, train_minutes: float, total_minutes: float,
+                 demos_used: int | None = None) -> Path:
     """``report.md`` with the command, budget, results table and plots; returns its path."""
     plots = []
     if history:
@@ -127,9 +128,11 @@ def write_report(run: Path, args, cfg, history: list, results: dict, train_minut
     lines = [
         f"# BC curriculum run `{run.name}`", "",
         f"Preset `{cfg.name}`, memory {'on' if cfg.policy.memory else 'off'}, tasks `{args.env_ids}`, "
-        f"{args.cameras} {args.image_size}px, {args.demos} demonstrations per task (sub-tasks {args.demo_subtasks}), "
+        f"{args.cameras} {args.image_size}px, {demos_used if demos_used is not None else args.demos} demonstrations "
+        f"(seed indices < {args.demos}, sub-tasks {args.demo_subtasks}), "
         f"{args.iterations} iterations x {args.batch_episodes} episodes, curriculum `{args.curriculum}`.", "",
-        f"Wall time: {train_minutes:.1f} min to the end of training, {total_minutes:.1f} min in all.", "",
+        f"Wall time of this invocation (a resumed run counts from its restart): {train_minutes:.1f} min to the "
+        f"end of training, {total_minutes:.1f} min in all.", "",
         "| task | sub-tasks | success | episodes |", "|---|---|---|---|",
     ]
     for name, out in results.items():

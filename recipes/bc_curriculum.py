@@ -189,7 +189,8 @@ def main(argv=None):
     (run / "eval.json").write_text(json.dumps(results, indent=1))
 
     # ---- 5. report -------------------------------------------------------------------------
-    path = reporting.write_report(run, args, cfg, history, results, train_minutes, (time.time() - started) / 60)
+    path = reporting.write_report(run, args, cfg, history, results, train_minutes, (time.time() - started) / 60,
+                                  demos_used=len(episodes))
     if logger is not None:
         logger.finish()
     print(f"report: {path}")
