@@ -83,7 +83,10 @@ def recipe_config(args: Args):
 
 
 def curriculum_stage(curriculum: str, iteration: int, total: int) -> int:
-    """Max sub-tasks allowed at ``iteration`` of ``total`` under ``"k1:share1,k2:share2,..."``."""
+    """Max sub-tasks allowed at ``iteration`` of ``total`` under ``"k1:share1,k2:share2,..."``.
+
+    Stages are shares of ``total``: resuming with a larger ``--iterations`` stretches them (a run
+    extended from 240 to 480 iterations goes back to an earlier stage for a while)."""
     stages = [(int(k), float(s)) for k, s in (part.split(":") for part in curriculum.split(","))]
     norm = sum(s for _, s in stages)
     edge = 0.0
