@@ -36,7 +36,7 @@ class Args:
     image_size: int = 64
     demos: int = 16  # demonstrations per task (seed indices 0..demos-1)
     demo_subtasks: str = "2,3"  # num_subtasks cycled over demonstrations
-    demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>
+    demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>_k<demo-subtasks>
     demo_workers: int = 2
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the iterations
@@ -119,7 +119,8 @@ def main(argv=None):
     # ---- 1. demonstrations (resumable: only missing seed indices are collected) ------------
     datasets = {}
     for env_id in env_ids:
-        root = Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}"
+        schedule = args.demo_subtasks.replace(",", "-")
+        root = Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{schedule}"
         if args.collect:
             collect_demos(root, env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
                           cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
