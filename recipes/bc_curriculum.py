@@ -47,10 +47,10 @@ class Args:
     weight_decay: float = 1e-4
     seed: int = 0
     ckpt_every: int = 10
-    eval_episodes: int = 6  # per task and sub-task count
+    eval_episodes: int = 4  # per task and sub-task count
     eval_subtasks: str = "2,3"
     eval_seed: int = 10_000  # evaluation seeds are disjoint from the demonstrations'
-    steps_per_subtask: int = 60  # evaluation step limit = steps_per_subtask * num_subtasks
+    steps_per_subtask: int = 40  # evaluation step limit = steps_per_subtask * num_subtasks (the expert needs ~21-31)
     wandb: bool = True  # offline mode (no server)
     out: str = "runs/bc_curriculum"
     overrides: list = field(default_factory=list)  # --set section.field=value (gm_rl.config)
