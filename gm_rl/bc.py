@@ -126,7 +126,8 @@ class SequenceBC:
         losses["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before))
         return losses, new_memory
 
-    def weighted(self, losses: dict) -> torch.Tensor:
+    def weighted(self, losses: dict):
+        """The paper's total L from the four terms (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"])
@@ -156,8 +157,7 @@ class SequenceBC:
                 totals[k] = totals.get(k, 0.0) + float(v.detach())
             windows += 1
         out = {k: v / windows for k, v in totals.items()}
-        out["loss"] = (out["action"] + self.cfg.policy.lambda_complete * out["complete"]
-                       + self.cfg.policy.lambda_temporal * out["temporal"] + self.cfg.policy.lambda_update * out["update"])
+        out["loss"] = float(self.weighted(out))
         return out
 
 
