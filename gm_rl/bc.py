@@ -10,10 +10,19 @@ the demonstration's completion events (teacher forcing of the completion signal)
 
 Shapes: a cached episode is a TensorDict [T]; a batch is [B, T] with ``mask`` [B, T] (False on
 padding past an episode's end).
+
+Data-parallel training (``torchrun``): every rank builds the same global batch, draws the same
+diffusion noise for it (``DiffusionActionHead.draw_noise``, one draw per episode and step, so a
+sample's loss does not depend on the rank it lands on) and trains on its shard ``batch[rank::world]``.
+Each loss term is the rank's numerator over the denominator summed across ranks, and the gradients
+are summed across ranks (one flat ``all_reduce``; this is what ``DistributedDataParallel`` does, done
+by hand because one optimiser step here spans many forward calls of several modules). The update
+therefore equals a single process's on the global batch, up to float summation order.
 """
 from __future__ import annotations
 
 import torch
+import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
@@ -84,13 +93,24 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
+LOSS_TERMS = ("action", "complete", "update", "temporal")
+
+
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
 class SequenceBC:
-    """One optimisation pass over a [B, T] batch: ``step(batch) -> dict of mean losses``."""
+    """One optimisation pass over a [B, T] batch: ``step(batch) -> dict of mean losses``.
+
+    Under an initialised ``torch.distributed`` process group, ``step`` takes the *global* batch
+    (the same on every rank) and trains on this rank's shard (module docstring)."""
 
     def __init__(self, policy, optimizer, tbptt: int = 16, grad_clip: float = 1.0):
         cfg = policy.config
         self.cfg, self.policy, self.optimizer = cfg, policy, optimizer
         self.tbptt, self.grad_clip = tbptt, grad_clip
+        self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
         self.read = find_module(policy, ReadQueries)
         self.memory = find_module(policy, GaussianMemory)
         self.visual = find_module(policy, VisualTokenizer)
@@ -111,9 +131,11 @@ class SequenceBC:
         p = self.cfg.policy
         mask = td.get("mask")
         chunk_mask = td.get("chunk_mask") & mask.unsqueeze(-1)
-        losses = {
-            "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask),
-            "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")), mask),
+        parts = {
+            "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask,
+                                     noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True),
+            "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")),
+                                            mask, parts=True),
         }
         written = td.get(("next", "memory"))
         if p.memory:
@@ -122,9 +144,16 @@ class SequenceBC:
         else:
             new_memory = old_memory
         pose = td.get(("privileged", "object_pose"))
-        losses["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight)
-        losses["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before))
-        return losses, new_memory
+        parts["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight, parts=True)
+        parts["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before), parts=True)
+        return self._reduce(parts), new_memory
+
+    def _reduce(self, parts: dict) -> dict:
+        """{term: (numerator, denominator)} -> {term: numerator / denominator summed over ranks}."""
+        den = torch.stack([parts[k][1].detach().float() for k in LOSS_TERMS])
+        if self.world > 1:
+            dist.all_reduce(den)
+        return {k: parts[k][0] / den[i].clamp(min=1.0).to(parts[k][0].dtype) for i, k in enumerate(LOSS_TERMS)}
 
     def weighted(self, losses: dict):
         """The paper's total L from the four terms (tensors or floats)."""
@@ -132,11 +161,39 @@ class SequenceBC:
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"])
 
+    def _sum_gradients(self) -> None:
+        """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank
+        gets one on every rank (zeros where it had none), so every rank's optimiser steps the same set."""
+        has = torch.tensor([p.grad is not None for p in self.params], dtype=torch.float32)
+        dist.all_reduce(has, op=dist.ReduceOp.MAX)
+        used = [p for p, h in zip(self.params, has.tolist()) if h > 0]
+        for p in used:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        flat = torch.cat([p.grad.reshape(-1) for p in used])
+        dist.all_reduce(flat)
+        offset = 0
+        for p in used:
+            p.grad.copy_(flat[offset:offset + p.numel()].view_as(p))
+            offset += p.numel()
+
     def step(self, batch: TensorDictBase) -> dict:
-        """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
+        """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window.
+
+        The diffusion noise is drawn for the whole batch from torch's global generator (seed it per
+        iteration for reproducible runs), before the batch is sharded over ranks."""
+        noise, k = self.head.draw_noise(*batch.shape)
+        batch = batch.clone(False)
+        batch.set("diffusion_noise", noise)
+        batch.set("diffusion_k", k)
+        if self.world > 1:
+            if batch.shape[0] % self.world:
+                raise ValueError(f"batch of {batch.shape[0]} episodes cannot be split over {self.world} ranks; "
+                                 f"use a multiple of the world size")
+            batch = batch[self.rank::self.world]
         b, horizon = batch.shape
         memory = empty_memory(self.cfg.memory.spec(), b)
-        totals, windows = {}, 0
+        totals, windows = torch.zeros(len(LOSS_TERMS)), 0
         for start in range(0, horizon, self.tbptt):
             memory = memory.detach()
             window = []
@@ -148,15 +205,18 @@ class SequenceBC:
                 before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
                 losses, memory = self.step_losses(td, memory, before)
                 window.append(losses)
-            mean = {k: torch.stack([w[k] for w in window]).mean() for k in window[0]}
+            mean = {k: torch.stack([w[k] for w in window]).mean() for k in LOSS_TERMS}
             self.optimizer.zero_grad(set_to_none=True)
             self.weighted(mean).backward()
+            if self.world > 1:
+                self._sum_gradients()
             torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
             self.optimizer.step()
-            for k, v in mean.items():
-                totals[k] = totals.get(k, 0.0) + float(v.detach())
+            totals += torch.stack([mean[k].detach().float() for k in LOSS_TERMS])
             windows += 1
-        out = {k: v / windows for k, v in totals.items()}
+        if self.world > 1:
+            dist.all_reduce(totals)  # each rank's terms are its share of the global mean
+        out = {k: float(v) / windows for k, v in zip(LOSS_TERMS, totals)}
         out["loss"] = float(self.weighted(out))
         return out
 

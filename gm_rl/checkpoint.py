@@ -2,6 +2,11 @@
 
 ``save_checkpoint`` writes ``path.tmp``, fsyncs, records the sha256 in ``path.sha256`` and renames
 both into place; ``load_checkpoint`` recomputes the digest and refuses a mismatch.
+
+The two renames are not one atomic step: a process killed between them leaves the new digest next
+to the old checkpoint, with the complete new checkpoint still in ``path.tmp``. ``load_checkpoint``
+recognises that state (``path.tmp`` matches the recorded digest) and finishes the rename, so a kill
+at any point leaves either the old or the new checkpoint loadable, never neither.
 """
 from __future__ import annotations
 
@@ -48,6 +53,10 @@ def load_checkpoint(path: str, map_location="cpu") -> dict:
     if os.path.exists(digest_file):
         expected = open(digest_file).read().strip()
         actual = sha256_file(path)
+        tmp = path + ".tmp"
+        if actual != expected and os.path.exists(tmp) and sha256_file(tmp) == expected:
+            os.replace(tmp, path)  # killed between the two renames of save_checkpoint: roll forward
+            actual = expected
         if actual != expected:
             raise CorruptCheckpointError(
                 f"checkpoint {path!r} is corrupted: sha256 {actual[:12]}... != recorded {expected[:12]}..."

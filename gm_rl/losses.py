@@ -19,9 +19,20 @@ from tensordict import TensorDictBase
 from gm_rl.metrics import body_frame
 
 
-def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.Tensor, relevance: float = 5.0):
+def weighted_mean(err: torch.Tensor, weight: torch.Tensor, parts: bool = False):
+    """sum(weight * err) / sum(weight) (the denominator clamped at 1), or with ``parts`` the pair
+    (numerator, denominator): data-parallel training divides each rank's numerator by the
+    denominator summed over ranks, so the gradient equals one process's on the whole batch."""
+    weight = weight.to(err.dtype)
+    num, den = (weight * err).sum(), weight.sum()
+    return (num, den) if parts else num / den.clamp(min=1.0)
+
+
+def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.Tensor, relevance: float = 5.0,
+                parts: bool = False):
     """memory [B] of [B,N,...] with labels; object_pose [B,K,7]; moved bool [B,K] (body k+1 moves in
-    the episode). Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot)."""
+    the episode). Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot),
+    or its (numerator, denominator) with ``parts``."""
     body = memory.get(("label", "body_id"))
     target = body_frame(memory.get(("label", "body_coords")), body, object_pose, inverse=False)
     dist = (memory.get("mean") - target).norm(dim=-1)
@@ -29,10 +40,10 @@ def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.
     is_moved = moved.gather(1, (body - 1).clamp(0, max(k - 1, 0))) & (body >= 1) if k else torch.zeros_like(body, dtype=torch.bool)
     weight = torch.where(is_moved, torch.full_like(dist, relevance), torch.ones_like(dist))
     weight = weight * (memory.get("valid") & (body >= 0)).to(dist.dtype)
-    return (weight * dist).sum() / weight.sum().clamp(min=1.0)
+    return weighted_mean(dist, weight, parts)
 
 
-def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.Tensor):
+def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.Tensor, parts: bool = False):
     """Stop-gradient consistency of static bodies' Gaussians between two memories [B] of [B,N,...].
 
     static_body: bool [B, K+1], index 0 = background, k = object k (1-based); a slot counts when it
@@ -41,9 +52,8 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
     body = new.get(("label", "body_id"))
     same = old.get("valid") & new.get("valid") & (new.get("t_created") == old.get("t_created"))
     static = static_body.gather(1, body.clamp(min=0)) & (body >= 0)
-    use = (same & static).to(new.get("mean").dtype)
     err = (new.get("mean") - old.get("mean").detach()).pow(2).sum(-1)
-    return (use * err).sum() / use.sum().clamp(min=1.0)
+    return weighted_mean(err, same & static, parts)
 
 
 def moved_bodies(object_pose: torch.Tensor, threshold: float = 0.02) -> torch.Tensor:

@@ -21,6 +21,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from gm_rl.losses import weighted_mean
+
 
 def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
     """Sinusoidal embedding of diffusion steps k [B] -> [B, dim]."""
@@ -71,24 +73,33 @@ class DiffusionActionHead(TensorDictModuleBase):
         self.sample_scheduler.set_timesteps(inference_steps)
         self.generator = None  # a torch.Generator makes sampling reproducible
 
-    def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, *,
+             noise: torch.Tensor | None = None, k: torch.Tensor | None = None, parts: bool = False):
         """DDPM loss (on the clean chunk or the noise, ``prediction``). context [B,d]; target chunk [B,H,A]
-        in [-1,1]; mask [B,H] (False: padding)."""
-        if self.noise_samples > 1:  # several noise draws per context: a cheap, lower-variance gradient
-            n = self.noise_samples
+        in [-1,1]; mask [B,H] (False: padding). ``noise`` [B,n,H*A] and diffusion steps ``k`` [B,n] (n =
+        ``noise_samples``) may be given (``draw_noise``) so the loss of a sample does not depend on
+        which batch or rank it is in; drawn here otherwise. ``parts``: (numerator, denominator)."""
+        b, n = context.shape[0], self.noise_samples
+        if noise is None:
+            noise, k = self.draw_noise(b)
+        if n > 1:  # several noise draws per context: a cheap, lower-variance gradient
             context, target = context.repeat(n, 1), target.repeat(n, 1, 1)
             mask = None if mask is None else mask.repeat(n, 1)
-        b = context.shape[0]
-        x0 = target.reshape(b, -1)
-        noise = torch.randn_like(x0)
-        k = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (b,), device=x0.device)
+        # [B, n, ...] -> [n*B, ...], the order of repeat(): row j*B + i is draw j of sample i
+        noise = noise.transpose(0, 1).reshape(n * b, -1).to(context.device)
+        k = k.transpose(0, 1).reshape(n * b).to(context.device)
+        x0 = target.reshape(n * b, -1)
         noisy = self.train_scheduler.add_noise(x0, noise, k)
         goal = x0 if self.prediction == "sample" else noise
-        err = (self.net(noisy, k, context) - goal).pow(2).reshape(b, self.horizon, self.action_dim).mean(-1)
-        if mask is None:
-            return err.mean()
-        mask = mask.to(err.dtype)
-        return (err * mask).sum() / mask.sum().clamp(min=1)
+        err = (self.net(noisy, k, context) - goal).pow(2).reshape(n * b, self.horizon, self.action_dim).mean(-1)
+        return weighted_mean(err, torch.ones_like(err) if mask is None else mask, parts)
+
+    def draw_noise(self, *batch_shape: int, generator: torch.Generator | None = None):
+        """Training noise [*batch_shape, n, H*A] and diffusion steps [*batch_shape, n] from ``generator``."""
+        n, flat = self.noise_samples, self.horizon * self.action_dim
+        noise = torch.randn(*batch_shape, n, flat, generator=generator)
+        k = torch.randint(0, self.train_scheduler.config.num_train_timesteps, (*batch_shape, n), generator=generator)
+        return noise, k
 
     @torch.no_grad()
     def sample(self, context: torch.Tensor) -> torch.Tensor:
@@ -120,11 +131,9 @@ class CompletionHead(TensorDictModuleBase):
         return tensordict
 
     @staticmethod
-    def loss(logit: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, pos_weight: float = 10.0):
+    def loss(logit: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, pos_weight: float = 10.0,
+             parts: bool = False):
         """BCE of logits [B,1] against completion events [B,1]; events are rare, so positives weigh more."""
         w = torch.as_tensor(pos_weight, device=logit.device)
         err = F.binary_cross_entropy_with_logits(logit, target.float(), pos_weight=w, reduction="none").squeeze(-1)
-        if mask is None:
-            return err.mean()
-        mask = mask.to(err.dtype)
-        return (err * mask).sum() / mask.sum().clamp(min=1)
+        return weighted_mean(err, torch.ones_like(err) if mask is None else mask, parts)

@@ -4,6 +4,7 @@
     bash scripts/gm python recipes/bc_curriculum.py --run-name hb_full --demos 240 \
         --demo-subtasks 2,3,3,4,5 --iterations 1500 --eval-episodes 100 --eval-subtasks 3
     bash scripts/gm python recipes/bc_curriculum.py --run-name hb_nomem --set policy.memory=False ...
+    bash scripts/gm torchrun --nproc_per_node=2 recipes/bc_curriculum.py --no-collect ...   # data-parallel
 
 Top to bottom: (1) collect scripted-expert demonstrations if the dataset lacks them (resumable);
 (2) build the policy (``gm_rl.policy.make_policy``) and cache the frozen encoder's outputs per
@@ -14,6 +15,11 @@ samples episodes with at most ``curriculum[i]`` sub-tasks for its share of the i
 Everything lands in ``runs/bc_curriculum/<run-name>/``: ``config.json``, ``metrics.csv``, wandb's
 offline run, ``checkpoint.pt`` (atomic, with a sha256; a killed run resumes from it when started
 again with the same command), ``eval.json``, ``report.md``, ``*.png``.
+
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the run is data-parallel: gloo on CPU, NCCL when CUDA is
+present; ``--batch-episodes`` is the global batch, split over the ranks (``gm_rl.bc``); rank 0
+alone collects demonstrations, writes files and evaluates. Multi-node: the same command on every
+node with ``--nnodes=N --node-rank=i --rdzv-backend=c10d --rdzv-endpoint=HOST:PORT``.
 """
 from __future__ import annotations
 
@@ -47,7 +53,7 @@ class Args:
     weight_decay: float = 1e-4
     seed: int = 0
     ckpt_every: int = 10
-    eval_episodes: int = 4  # per task and sub-task count
+    eval_episodes: int = 4  # per task and sub-task count (0: no evaluation)
     eval_subtasks: str = "2,3"
     eval_seed: int = 10_000  # evaluation seeds are disjoint from the demonstrations'
     steps_per_subtask: int = 40  # evaluation step limit = steps_per_subtask * num_subtasks (the expert needs ~21-31)
@@ -97,6 +103,24 @@ def curriculum_stage(curriculum: str, iteration: int, total: int) -> int:
     return stages[-1][0]
 
 
+def dataset_root(args: Args, env_id: str) -> Path:
+    """<demo_dir>/<env_id>_<cameras>_<size>_k<schedule>: runs with different schedules never share one."""
+    return Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{args.demo_subtasks.replace(',', '-')}"
+
+
+def init_distributed():
+    """(rank, world size) under torchrun (a process group is created), else (0, 1)."""
+    import torch
+    import torch.distributed as dist
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), world
+
+
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -109,23 +133,30 @@ def main(argv=None):
     from gm_rl.policy import make_policy
     from gm_rl import report as reporting
 
+    rank, world = init_distributed()
+    lead = rank == 0  # the one process that collects, writes files and evaluates
+    if args.batch_episodes % world:
+        raise ValueError(f"--batch-episodes {args.batch_episodes} must be a multiple of the world size {world}")
     run = Path(args.out) / args.run_name
     run.mkdir(parents=True, exist_ok=True)
     cfg = recipe_config(args)
     env_ids = [e for e in args.env_ids.split(",") if e]
-    (run / "config.json").write_text(json.dumps({"args": asdict(args), "config": as_dict(cfg)}, indent=2))
+    if lead:
+        (run / "config.json").write_text(json.dumps({"args": asdict(args), "config": as_dict(cfg)}, indent=2))
     started = time.time()
 
     # ---- 1. demonstrations (resumable: only missing seed indices are collected) ------------
     datasets = {}
     for env_id in env_ids:
-        schedule = args.demo_subtasks.replace(",", "-")
-        root = Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{schedule}"
-        if args.collect:
-            collect_demos(root, env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
+        if args.collect and lead:
+            collect_demos(dataset_root(args, env_id), env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
                           cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
-        datasets[env_id] = DemoDataset(root)
-        print(f"{env_id}: {datasets[env_id]}")
+    if world > 1:
+        torch.distributed.barrier()  # the other ranks wait for rank 0's collection
+    for env_id in env_ids:
+        datasets[env_id] = DemoDataset(dataset_root(args, env_id))
+        if lead:
+            print(f"{env_id}: {datasets[env_id]}")
 
     # ---- 2. policy + cached frozen-encoder outputs -----------------------------------------
     torch.manual_seed(args.seed)
@@ -137,7 +168,7 @@ def main(argv=None):
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
-        episodes += cache_dataset(ds, policy, idx)
+        episodes += cache_dataset(ds, policy, idx, progress=lead)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -155,8 +186,9 @@ def main(argv=None):
         optimizer.load_state_dict(state["optimizer"])
         history, start_iter = state["history"], state["iteration"]
         print(f"resumed from {ckpt_path} at iteration {start_iter}")
-    logger = reporting.open_wandb(run, args, cfg) if args.wandb else None
-    bar = tqdm(range(start_iter, args.iterations), desc="bc", initial=start_iter, total=args.iterations)
+    logger = reporting.open_wandb(run, args, cfg) if args.wandb and lead else None
+    bar = tqdm(range(start_iter, args.iterations), desc="bc", initial=start_iter, total=args.iterations,
+               disable=not lead)
     for it in bar:
         stage = curriculum_stage(args.curriculum, it, args.iterations)
         pool = [i for i, k in enumerate(subtasks) if k <= stage] or list(range(len(episodes)))
@@ -170,11 +202,15 @@ def main(argv=None):
         bar.set_postfix(loss=f"{losses['loss']:.3f}", act=f"{losses['action']:.3f}", k=stage)
         if logger is not None:
             logger.log(row, step=it + 1)
-        if (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations:
+        if lead and ((it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations):
             save_checkpoint(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), iteration=it + 1,
                                  history=history, config=as_dict(cfg), args=asdict(args)), ckpt_path)
             reporting.write_csv(run / "metrics.csv", history)
     train_minutes = (time.time() - started) / 60
+    if world > 1:
+        torch.distributed.destroy_process_group()
+        if not lead:
+            return None
 
     # ---- 4. evaluation with a TorchRL Collector --------------------------------------------
     from gm_rl.evaluation import eval_env_factory, evaluate
@@ -182,7 +218,7 @@ def main(argv=None):
     results = {}
     policy.eval()
     for env_id in env_ids:
-        for k in [int(k) for k in args.eval_subtasks.split(",")]:
+        for k in [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []:
             factory = eval_env_factory(env_id, cfg, num_subtasks=k, cameras=args.cameras, image_size=args.image_size,
                                        seed=args.eval_seed, steps_per_subtask=args.steps_per_subtask)
             out = evaluate(policy, factory, args.eval_episodes)
