@@ -111,6 +111,7 @@ class SequenceBC:
         self.cfg, self.policy, self.optimizer = cfg, policy, optimizer
         self.tbptt, self.grad_clip = tbptt, grad_clip
         self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
+        self.device = next(policy.parameters()).device  # batches move here; the cache stays on the CPU
         self.read = find_module(policy, ReadQueries)
         self.memory = find_module(policy, GaussianMemory)
         self.visual = find_module(policy, VisualTokenizer)
@@ -164,7 +165,7 @@ class SequenceBC:
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank
         gets one on every rank (zeros where it had none), so every rank's optimiser steps the same set."""
-        has = torch.tensor([p.grad is not None for p in self.params], dtype=torch.float32)
+        has = torch.tensor([p.grad is not None for p in self.params], dtype=torch.float32, device=self.device)
         dist.all_reduce(has, op=dist.ReduceOp.MAX)
         used = [p for p, h in zip(self.params, has.tolist()) if h > 0]
         for p in used:
@@ -191,16 +192,17 @@ class SequenceBC:
                 raise ValueError(f"batch of {batch.shape[0]} episodes cannot be split over {self.world} ranks; "
                                  f"use a multiple of the world size")
             batch = batch[self.rank::self.world]
+        batch = batch.to(self.device)
         b, horizon = batch.shape
-        memory = empty_memory(self.cfg.memory.spec(), b)
-        totals, windows = torch.zeros(len(LOSS_TERMS)), 0
+        memory = empty_memory(self.cfg.memory.spec(), b, device=self.device)
+        totals, windows = torch.zeros(len(LOSS_TERMS), device=self.device), 0
         for start in range(0, horizon, self.tbptt):
             memory = memory.detach()
             window = []
             for t in range(start, min(start + self.tbptt, horizon)):
                 td = batch[:, t].clone(False)
                 td.set("memory", memory)
-                td.set("step_count", torch.full((b, 1), t, dtype=torch.int64))
+                td.set("step_count", torch.full((b, 1), t, dtype=torch.int64, device=self.device))
                 td = self.forward_step(td)
                 before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
                 losses, memory = self.step_losses(td, memory, before)

@@ -52,6 +52,7 @@ class Args:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     seed: int = 0
+    device: str = "cpu"  # training device ("cuda": one GPU per rank under torchrun); evaluation runs on the CPU
     ckpt_every: int = 10
     eval_episodes: int = 4  # per task and sub-task count (0: no evaluation)
     eval_subtasks: str = "2,3"
@@ -108,17 +109,21 @@ def dataset_root(args: Args, env_id: str) -> Path:
     return Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{args.demo_subtasks.replace(',', '-')}"
 
 
-def init_distributed():
-    """(rank, world size) under torchrun (a process group is created), else (0, 1)."""
+def init_distributed(device: str):
+    """(rank, world size, device) under torchrun (creates the process group: NCCL for CUDA training,
+    gloo on the CPU), else (0, 1, device)."""
     import torch
     import torch.distributed as dist
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
-        return 0, 1
+        return 0, 1, device
+    if device.startswith("cuda"):
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+        torch.cuda.set_device(device)
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    return dist.get_rank(), world
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return dist.get_rank(), world, device
 
 
 def main(argv=None):
@@ -133,7 +138,7 @@ def main(argv=None):
     from gm_rl.policy import make_policy
     from gm_rl import report as reporting
 
-    rank, world = init_distributed()
+    rank, world, device = init_distributed(args.device)
     lead = rank == 0  # the one process that collects, writes files and evaluates
     if args.batch_episodes % world:
         raise ValueError(f"--batch-episodes {args.batch_episodes} must be a multiple of the world size {world}")
@@ -171,6 +176,7 @@ def main(argv=None):
         episodes += cache_dataset(ds, policy, idx, progress=lead)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
+    policy.to(device)
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt)
@@ -181,7 +187,7 @@ def main(argv=None):
     ckpt_path = str(run / "checkpoint.pt")
     history, start_iter = [], 0
     if os.path.exists(ckpt_path):
-        state = load_checkpoint(ckpt_path)
+        state = load_checkpoint(ckpt_path, map_location=device)
         policy.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
         history, start_iter = state["history"], state["iteration"]
@@ -216,7 +222,7 @@ def main(argv=None):
     from gm_rl.evaluation import eval_env_factory, evaluate
 
     results = {}
-    policy.eval()
+    policy.to("cpu").eval()  # the CPU simulator's observations are CPU tensors
     for env_id in env_ids:
         for k in [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []:
             factory = eval_env_factory(env_id, cfg, num_subtasks=k, cameras=args.cameras, image_size=args.image_size,

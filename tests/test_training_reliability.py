@@ -132,3 +132,14 @@ def test_corrupted_checkpoint_is_refused(tmp_path):
     open(path, "wb").write(bytes(data))
     with pytest.raises(CorruptCheckpointError, match="sha256"):
         load_checkpoint(path)
+
+
+@pytest.mark.gpu
+def test_cuda_training_matches_the_cpu_run_closely(baseline):
+    """On a GPU machine (``-m gpu``): the same run trained on CUDA; kernels differ, so only the
+    losses are compared, loosely."""
+    tmp, reference = baseline
+    out = run_recipe(tmp, "cuda", "--no-collect", "--device", "cuda")
+    assert out.returncode == 0, out.stderr[-3000:]
+    cuda = load_checkpoint(str(tmp / "runs" / "cuda" / "checkpoint.pt"))
+    assert cuda["history"][0]["action"] == pytest.approx(reference["history"][0]["action"], rel=1e-2)
