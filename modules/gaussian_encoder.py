@@ -18,6 +18,16 @@ Reads ``("obs", rgb|depth|segmentation|intrinsics|cam2world)``; writes ``("live"
 int64 (object slot in 0..N_o-1, -1 = none), ``pixel`` [B,M] int64 (flat index into V*H*W, for
 labels gathered outside the policy); and ``("objects", ...)``: ``centroid`` [B,N_o,3], ``count``
 [B,N_o], ``mask`` [B,N_o] bool.
+
+Bad input (tests/test_bad_input.py):
+- depth 0, inf, NaN, negative or beyond ``MAX_DEPTH`` means no hit: such pixels are sampled only
+  when too few valid ones exist and then come out ``valid=False`` with mean 0, never NaN;
+- a frame without any valid pixel gives no object token (``("objects","mask")`` all False);
+- more segments than ``EncoderConfig.max_objects``: the largest (most sampled Gaussians) keep a
+  token, ties to the lower id; the Gaussians of the others get ``group=-1`` (live, never inserted);
+  negative segmentation ids mean "no segment" (``group=-1``); huge ids are renumbered;
+- wrong dtypes, mismatched view sizes and NaN/inf or zero-focal cameras raise ``ValueError``
+  naming the key (:func:`check_views`, which also lists the accepted casts).
 """
 from __future__ import annotations
 
@@ -41,18 +51,56 @@ COLOR_WEIGHT = 4.0
 
 
 def check_views(rgb, depth, seg, intrinsics, cam2world) -> None:
-    """Clear errors for malformed multi-view input (names the key and the expected shape)."""
+    """Clear errors for malformed multi-view input; each message names the key, what is expected
+    and what was received.
+
+    Accepted as documented casts (not errors): depth of any float dtype (float64 -> float32),
+    segmentation of any integer dtype (-> int64), intrinsics/cam2world of any float dtype
+    (-> float32). Rejected: rgb that is not uint8 (a float image in [0, 1] or [0, 255] is
+    ambiguous), integer depth (millimetres or metres?), float segmentation (interpolated ids
+    are not ids), views whose rgb/depth/segmentation sizes differ, NaN/inf camera matrices and
+    intrinsics without positive focal lengths (they would put NaN into every mean).
+
+    All views of a frame share one (H, W): they are stacked in one tensor on dim V.
+    """
     if rgb.dtype != torch.uint8 or rgb.dim() < 4 or rgb.shape[-1] != 3:
         raise ValueError(f"('obs','rgb') must be uint8 [B,V,H,W,3], got {rgb.dtype} {tuple(rgb.shape)}")
     lead = rgb.shape[:-1]
+    if min(lead[-3:]) < 1:
+        raise ValueError(f"('obs','rgb') needs at least one view of at least 1x1 pixels, got shape {tuple(rgb.shape)}")
     if depth.shape != lead or not torch.is_floating_point(depth):
-        raise ValueError(f"('obs','depth') must be float [B,V,H,W] = {tuple(lead)}, got {depth.dtype} {tuple(depth.shape)}")
-    if seg.shape != lead:
-        raise ValueError(f"('obs','segmentation') must be [B,V,H,W] = {tuple(lead)}, got {tuple(seg.shape)}")
-    if intrinsics.shape != (*lead[:-2], 3, 3):
-        raise ValueError(f"('obs','intrinsics') must be [B,V,3,3], got {tuple(intrinsics.shape)}")
-    if cam2world.shape != (*lead[:-2], 4, 4):
-        raise ValueError(f"('obs','cam2world') must be [B,V,4,4], got {tuple(cam2world.shape)}")
+        raise ValueError(
+            f"('obs','depth') must be float metres [B,V,H,W] = {tuple(lead)} (the shape of ('obs','rgb') "
+            f"without its channel dim), got {depth.dtype} {tuple(depth.shape)}"
+        )
+    if seg.shape != lead or seg.is_floating_point() or seg.is_complex():
+        raise ValueError(
+            f"('obs','segmentation') must be integer ids [B,V,H,W] = {tuple(lead)}, got {seg.dtype} {tuple(seg.shape)}"
+        )
+    for key, x, n in (("intrinsics", intrinsics, 3), ("cam2world", cam2world, 4)):
+        if x.shape != (*lead[:-2], n, n) or not torch.is_floating_point(x):
+            raise ValueError(f"('obs','{key}') must be float [B,V,{n},{n}] = {(*lead[:-2], n, n)}, got {x.dtype} {tuple(x.shape)}")
+        if not bool(torch.isfinite(x).all()):  # a few numbers per view: cheap
+            raise ValueError(f"('obs','{key}') must be finite, got NaN/inf in {int((~torch.isfinite(x)).sum())} entries")
+    if not bool(((intrinsics[..., 0, 0] > 0) & (intrinsics[..., 1, 1] > 0)).all()):
+        raise ValueError(
+            f"('obs','intrinsics') must have positive focal lengths fx, fy, got "
+            f"fx in [{float(intrinsics[..., 0, 0].min()):.4g}, {float(intrinsics[..., 0, 0].max()):.4g}], "
+            f"fy in [{float(intrinsics[..., 1, 1].min()):.4g}, {float(intrinsics[..., 1, 1].max()):.4g}]"
+        )
+
+
+def dense_segment_ids(seg: torch.Tensor, pixels: int) -> torch.Tensor:
+    """Ids [B, P] as given when they are below P, else renumbered 0..S-1 in ascending order.
+
+    The pixel sampler and the token budget bincount ids, so a huge id (hashes, 2^40) would
+    allocate terabytes; ascending renumbering keeps every count and tie-break as before.
+    Negative ids (no segment) stay negative.
+    """
+    if seg.numel() == 0 or int(seg.max()) < pixels:
+        return seg
+    uniq, inverse = torch.unique(seg, return_inverse=True)
+    return torch.where(seg < 0, -1, inverse - int((uniq < 0).sum()))
 
 
 def unproject(depth: torch.Tensor, intrinsics: torch.Tensor, cam2world: torch.Tensor, pixel_uv: torch.Tensor) -> torch.Tensor:
@@ -205,9 +253,12 @@ class GaussianEncoder(TensorDictModuleBase):
         """rgb [B,V,H,W,3] uint8, depth [B,V,H,W], seg [B,V,H,W], intr [B,V,3,3], c2w [B,V,4,4]."""
         b, v, h, w, _ = rgb.shape
         m, n_o = self.cfg.live_gaussians, self.cfg.max_objects
+        # no-hit pixels (0, inf, NaN, negative, beyond MAX_DEPTH) are never live Gaussians
         depth = torch.nan_to_num(depth.float(), nan=0.0, posinf=0.0, neginf=0.0)
+        intr, c2w = intr.float(), c2w.float()
         valid_px = (depth > 0) & (depth < MAX_DEPTH)
-        pix = sample_pixels(valid_px.reshape(b, -1), seg.reshape(b, -1).long(), m, self.generator)  # [B, M]
+        seg = dense_segment_ids(seg.reshape(b, -1).long(), v * h * w)
+        pix = sample_pixels(valid_px.reshape(b, -1), seg, m, self.generator)  # [B, M]
         view = pix // (h * w)
         row = (pix % (h * w)) // w
         col = pix % w
@@ -232,12 +283,15 @@ class GaussianEncoder(TensorDictModuleBase):
         mean = unproject(z, k, cam, uv)
         footprint = torch.log(z.clamp(min=1e-3) / k[..., 0, 0]).unsqueeze(-1)  # one pixel at depth z
         log_scale = footprint + log_scale.clamp(-3.0, 3.0)
-        quat = F.normalize(quat + torch.tensor([1.0, 0, 0, 0], device=quat.device), dim=-1)
+        quat = quat + torch.tensor([1.0, 0, 0, 0], device=quat.device)
+        # a zero quaternion has no rotation matrix (NaN covariance downstream): use the identity
+        degenerate = quat.norm(dim=-1, keepdim=True) < 1e-6
+        quat = F.normalize(torch.where(degenerate, torch.tensor([1.0, 0, 0, 0], device=quat.device), quat), dim=-1)
         opacity = torch.sigmoid(opacity - 2.0)
         mean = torch.where(valid.unsqueeze(-1), mean, torch.zeros_like(mean))  # never NaN, even for bad pixels
 
         if self.cfg.grouping == "segmentation":
-            group = seg.reshape(b, -1).long().gather(1, pix)
+            group = seg.gather(1, pix)
         else:
             features = torch.cat([mean[..., :2], HEIGHT_WEIGHT * mean[..., 2:], COLOR_WEIGHT * color], -1)
             group = kmeans_groups(features, valid, n_o, self.cfg.cluster_iters)

@@ -14,6 +14,12 @@ Keys (batch dims [B]; one batch dim, as in a rollout step):
 - writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
   ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
   ``("next", "memory", ...)``.
+
+Bad input: a memory of another capacity or feature width than the config (e.g. an env built with
+another ``memory=`` config) and a text embedding of another width than ``UMAConfig.text_dim``
+raise ``ValueError`` naming the key. An empty memory (every slot free, e.g. all pruned) reads
+well: the attention's null slot takes all the mass, so ``("uma","match")`` is 0 and ``z_mem`` is
+finite. A frame without object tokens leaves the memory unchanged (``MemoryWriter``).
 """
 from __future__ import annotations
 
@@ -76,6 +82,11 @@ class ReadQueries(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         text = tensordict.get(("task", "text_embedding"))
+        if text.shape[-1] != self.proj_text.in_features:
+            raise ValueError(
+                f"('task','text_embedding') must be [B, {self.proj_text.in_features}] (UMAConfig.text_dim; "
+                f"set it to TextEncoder(path).dim for another text model), got {tuple(text.shape)}"
+            )
         tau = tensordict.get(self.subtask_key).squeeze(-1)
         tau_encoding = pe_time(tau, 2 * self.mem.time_bands, self.mem.t_max).to(text.dtype)
         queries = self.learned + (self.proj_text(text) + self.proj_tau(tau_encoding)).unsqueeze(-2)
@@ -91,6 +102,9 @@ class GaussianMemory(TensorDictModuleBase):
         self.cfg = cfg
         self.subtask_key = subtask_key
         d, mem = cfg.uma.dim, cfg.memory
+        if cfg.uma.num_read < 1:
+            # with no read query, a frame without object tokens leaves self-attention nothing to attend to (NaN)
+            raise ValueError(f"UMAConfig.num_read must be >= 1, got {cfg.uma.num_read}")
         time_dim = 2 * mem.time_bands
         self.tokenizer = GaussianTokenizer(mem, d)
         self.uma = UnifiedMemoryAttention(
@@ -121,11 +135,24 @@ class GaussianMemory(TensorDictModuleBase):
         )
         return tokens, time_features
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _check_inputs(self, tensordict: TensorDictBase, memory: TensorDictBase) -> None:
+        """Shape-only checks (no pass over the data: this runs every env step)."""
         if tensordict.batch_dims != 1:
             raise ValueError(f"GaussianMemory expects one batch dim [B], got batch size {tuple(tensordict.batch_size)}")
+        mem = self.cfg.memory
+        b = tuple(tensordict.batch_size)
+        for key, expected in (("valid", b + (mem.capacity,)), ("feature", b + (mem.capacity, mem.feature_dim))):
+            got = tuple(memory.get(key).shape)
+            if got != expected:
+                raise ValueError(
+                    f"('memory','{key}') must be {list(expected)} (MemoryConfig capacity={mem.capacity}, "
+                    f"feature_dim={mem.feature_dim}), got {list(got)}: was the env built with another memory config?"
+                )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         live = tensordict.get("live")
         memory = tensordict.get("memory")
+        self._check_inputs(tensordict, memory)
         t = tensordict.get("step_count").reshape(-1).long()
         subtask = tensordict.get(self.subtask_key).reshape(-1).long()
         n_o = self.cfg.encoder.max_objects

@@ -47,6 +47,9 @@ class GaussianTokenizer(nn.Module):
     def forward(self, mean, log_scale, quat, opacity, color, feature, time_features=None) -> torch.Tensor:
         """mean [...,N,3], log_scale [...,N,3], quat [...,N,4], opacity [...,N,1], color [...,N,3] in
         [0,1], feature [...,N,F], optional time_features [...,N,2N_T] -> tokens [..., N, d]."""
+        # a zero quaternion (free slots, degenerate input) has no rotation: read it as the identity
+        identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=quat.dtype, device=quat.device)
+        quat = torch.where(quat.norm(dim=-1, keepdim=True) < 1e-12, identity, quat)
         x = torch.cat([mean, cov_vec6(log_scale, quat), opacity, color, feature], -1)
         tokens = self.mlp_enc(x) + self.pos_encoding(mean)
         if time_features is not None:

@@ -19,6 +19,11 @@ object, the object's total matched mass, which is ~1 when one observation token 
 (existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
 ``score_j`` is the total matched mass of token j (``insert_score="mass"``) or the paper's
 max_k A_jk scaled by the live count (``"max"``).
+
+An observation without any object token (every pixel no-hit: all depth NaN/0/inf) carries no
+evidence, so the write is skipped for that batch element (memory unchanged, inserted = pruned =
+0); the paper's update would read w = 0 as "everything vanished" and prune the whole memory
+after one blank frame.
 """
 from __future__ import annotations
 
@@ -36,7 +41,12 @@ def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.0
 
     mean [B,N,3] metres world; valid [B,N]; depth [B,V,H,W] metres; intrinsics [B,V,3,3];
     cam2world [B,V,4,4] (OpenCV) -> [B,N] bool.
+
+    Depth 0 or inf is "no hit" (nothing occludes the Gaussian there: visible); NaN is "unknown"
+    (the pixel saw nothing that can be trusted: not visible, so existence is left alone).
+    Float64 cameras or depth are cast to ``mean``'s dtype.
     """
+    depth, intrinsics, cam2world = (x.to(mean.dtype) for x in (depth, intrinsics, cam2world))
     b, v, h, w = depth.shape
     world2cam = torch.linalg.inv(cam2world)  # [B,V,4,4]
     cam = (world2cam[:, :, None, :3, :3] @ mean[:, None, :, :, None]).squeeze(-1) + world2cam[:, :, None, :3, 3]
@@ -48,7 +58,7 @@ def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.0
     flat = (r.clamp(0, h - 1) * w + u.clamp(0, w - 1))
     observed = depth.reshape(b, v, -1).gather(2, flat)
     in_front = (observed <= 0) | (z <= observed + margin)  # no hit: nothing occludes it
-    return (inside & in_front).any(1) & valid
+    return (inside & in_front & ~torch.isnan(observed)).any(1) & valid
 
 
 class MemoryWriter(nn.Module):
@@ -92,7 +102,8 @@ class MemoryWriter(nn.Module):
 
         memory: [B] TensorDict of [B,N,...]; match: [B,N_o,N]; q_obs: [B,N_o,d]; obs_mask [B,N_o];
         obs_centroid [B,N_o,3]; live: [B] TensorDict of the M live Gaussians (``group`` [B,M]);
-        time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged);
+        time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged;
+        also forced False where obs_mask holds no token);
         visible: optional [B,N] (visibility-aware existence).
         Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B]).
         """
@@ -120,6 +131,7 @@ class MemoryWriter(nn.Module):
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
+        write = write & obs_mask.any(-1)  # a blank frame is no evidence (module docstring)
         out = ops.where_batch(write, updated, memory)
         zero = torch.zeros_like(inserted)
         stats = dict(

@@ -7,8 +7,10 @@ with a CLIP model (its ``text_embeds``, ``gm_rl.modules.clip_text``) or any othe
 model (mean pooling). Nothing is downloaded. ``ReadQueries`` and the backbone read
 ``config.uma.text_dim`` entries: set it to ``TextEncoder(path).dim`` for another encoder.
 
-Instructions longer than the model's limit (512 tokens for MiniLM) are truncated; an empty
-instruction is embedded like any other string.
+Instructions longer than the model's limit (512 tokens for MiniLM, 77 for CLIP) are truncated:
+tokens past the limit do not change the embedding. An empty instruction is embedded like any
+other string (MiniLM: the embedding of ``[CLS] [SEP]``, finite and unit norm). A non-string entry
+or a number of strings other than the batch size raises.
 """
 from __future__ import annotations
 
@@ -83,7 +85,9 @@ class TextEncoder(TensorDictModuleBase):
 
                 self._cache.update(zip(missing, embed_clip_text(tokenizer, model, missing)))
                 return torch.stack([self._cache[t] for t in texts])
-            batch = tokenizer(missing, padding=True, truncation=True, return_tensors="pt")
+            # a folder whose tokenizer sets no model_max_length would otherwise not truncate at all
+            limit = min(tokenizer.model_max_length, getattr(model.config, "max_position_embeddings", 512))
+            batch = tokenizer(missing, padding=True, truncation=True, max_length=limit, return_tensors="pt")
             hidden = model(**batch).last_hidden_state
             mask = batch["attention_mask"].unsqueeze(-1).float()
             pooled = torch.nn.functional.normalize((hidden * mask).sum(1) / mask.sum(1).clamp(min=1), dim=-1)
@@ -99,6 +103,11 @@ class TextEncoder(TensorDictModuleBase):
         for t in flat:
             if not isinstance(t, str):
                 raise TypeError(f"('task','instruction') must hold strings, got {type(t).__name__}")
+        if len(flat) != tensordict.batch_size.numel():
+            raise ValueError(
+                f"('task','instruction') must hold one string per env, {tensordict.batch_size.numel()} for batch "
+                f"size {tuple(tensordict.batch_size)}, got {len(flat)}"
+            )
         emb = self.embed(flat).to(tensordict.device or "cpu")
         tensordict.set(("task", "text_embedding"), emb.reshape(*tensordict.batch_size, -1))
         return tensordict

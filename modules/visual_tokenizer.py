@@ -7,6 +7,10 @@ view gives grid^2 tokens; a learned view embedding tells the views apart. Option
 
 Reads ``("obs","rgb")`` uint8 [B,V,H,W,3] and ``("obs","depth")`` float32 metres [B,V,H,W]; writes
 ``("policy","z_2d")`` [B, V*P, d].
+
+Bad input: rgb that is not uint8 [B,V,H,W,3], more than ``MAX_VIEWS`` views, or depth that is not
+float [B,V,H,W] with rgb's B,V,H,W raise ``ValueError`` naming the key. Depth NaN/inf/negative
+(no hit) enters the CNN as 0; depth of another float dtype is cast to float32.
 """
 from __future__ import annotations
 
@@ -56,16 +60,25 @@ class VisualTokenizer(TensorDictModuleBase):
             raise ValueError(f"PolicyConfig.visual must be 'cnn', 'dinov2' or 'siglip', got {backend!r}")
         self.view_embedding = nn.Parameter(torch.randn(MAX_VIEWS, dim) * 0.02)
 
+    def _check_inputs(self, rgb: torch.Tensor, depth: torch.Tensor | None) -> None:
+        if rgb.dtype != torch.uint8 or rgb.dim() != 5 or rgb.shape[-1] != 3:
+            raise ValueError(f"('obs','rgb') must be uint8 [B,V,H,W,3], got {rgb.dtype} {tuple(rgb.shape)}")
+        if rgb.shape[1] > MAX_VIEWS:
+            raise ValueError(f"VisualTokenizer takes at most {MAX_VIEWS} views in ('obs','rgb'), got {rgb.shape[1]}")
+        if depth is not None and (depth.shape != rgb.shape[:-1] or not depth.is_floating_point()):
+            raise ValueError(
+                f"('obs','depth') must be float metres [B,V,H,W] = {tuple(rgb.shape[:-1])} (the shape of "
+                f"('obs','rgb') without its channel dim), got {depth.dtype} {tuple(depth.shape)}"
+            )
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         rgb = tensordict.get(("obs", "rgb"))
-        if rgb.dim() != 5 or rgb.shape[-1] != 3:
-            raise ValueError(f"('obs','rgb') must be [B,V,H,W,3], got {tuple(rgb.shape)}")
+        depth = tensordict.get(("obs", "depth")) if self.backend == "cnn" else None
+        self._check_inputs(rgb, depth)
         b, v, h, w, _ = rgb.shape
-        if v > MAX_VIEWS:
-            raise ValueError(f"VisualTokenizer takes at most {MAX_VIEWS} views, got {v}")
         images = rgb.float().permute(0, 1, 4, 2, 3).reshape(b * v, 3, h, w) / 255.0
-        if self.backend == "cnn":
-            depth = torch.nan_to_num(tensordict.get(("obs", "depth")).float(), nan=0.0, posinf=0.0, neginf=0.0)
+        if depth is not None:
+            depth = torch.nan_to_num(depth.float(), nan=0.0, posinf=0.0, neginf=0.0)
             images = torch.cat([images, depth.clamp(0, MAX_DEPTH).reshape(b * v, 1, h, w)], 1)
         tokens = self.core(images)  # [BV, P, d]
         tokens = tokens.reshape(b, v, tokens.shape[1], -1) + self.view_embedding[:v, None]

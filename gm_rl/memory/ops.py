@@ -89,6 +89,28 @@ def _dense_rank(values: torch.Tensor, use: torch.Tensor) -> Tuple[torch.Tensor, 
     return rank, new_group.sum(-1)
 
 
+def _finite_rows(new: TensorDictBase, batch_shape, m: int, device) -> torch.Tensor:
+    """bool [*B, M]: the new Gaussians whose attributes (and existence, if given) are all finite."""
+    ok = torch.ones(tuple(batch_shape) + (m,), dtype=torch.bool, device=device)
+    for key in ATTRIBUTE_KEYS + ("existence",):
+        if key in new.keys():
+            x = new.get(key)
+            if x.is_floating_point():
+                f = torch.isfinite(x.detach())
+                ok = ok & (f.flatten(len(batch_shape) + 1).all(-1) if f.dim() > len(batch_shape) + 1 else f)
+    return ok
+
+
+def _finite_slots(memory: TensorDictBase) -> torch.Tensor:
+    """bool [*B, N]: slots whose Gaussian attributes and existence are all finite."""
+    d = memory.get("valid").dim()
+    ok = torch.isfinite(memory.get("existence").detach())
+    for key in ATTRIBUTE_KEYS:
+        f = torch.isfinite(memory.get(key).detach())
+        ok = ok & (f.flatten(d).all(-1) if f.dim() > d else f)
+    return ok
+
+
 def num_live(memory: TensorDictBase) -> torch.Tensor:
     """Number of valid slots. memory [*B] -> int64 [*B]."""
     return memory.get("valid").sum(-1)
@@ -189,6 +211,10 @@ def insert(
     ``t_created = t_modified = t``, ``subtask``, ``valid = True`` and existence from
     ``new["existence"]`` if present, else ``init_existence``.
 
+    Bad input: a masked Gaussian with any NaN/inf attribute (or existence) is skipped, as if its
+    mask were False, so nothing non-finite ever enters the memory.  Valid slots whose existence
+    is NaN (a corrupted memory) are the first to be overwritten once the memory is full.
+
     Object ids: ``new["object_id"]`` [*B, M] are labels local to this call (e.g. the observation
     token index); equal labels form one object.  Each distinct label of an inserted, unmatched
     Gaussian gets a fresh memory id ``base + rank`` with ``base = max(valid memory object_id) + 1``
@@ -225,6 +251,8 @@ def insert(
     if tuple(mask.shape[:-1]) != batch_shape:
         raise ValueError(f"new['mask'] has shape {list(mask.shape)}, expected {list(batch_shape) + ['M']}")
 
+    mask = mask & _finite_rows(new, batch_shape, m, device)
+
     limit = n if max_live is None else max(0, min(int(max_live), n))
     if max_live is not None:
         memory, _ = cap(memory, limit)
@@ -242,7 +270,9 @@ def insert(
     free_rank = torch.cumsum(free.long(), dim=-1) - 1
     free_budget = (limit - live).clamp(min=0)
     eligible_free = free & (free_rank < free_budget.unsqueeze(-1))
-    key = torch.where(valid, existence.detach().float(), torch.full_like(existence, float("inf"), dtype=torch.float32))
+    # NaN existence (corrupted slot) sorts between free slots (-1) and the lowest real existence
+    e_key = torch.nan_to_num(existence.detach().float(), nan=-0.5)
+    key = torch.where(valid, e_key, torch.full_like(e_key, float("inf")))
     key = torch.where(eligible_free, torch.full_like(key, -1.0), key)
     slot_order = torch.argsort(key, dim=-1, stable=True)  # [*B, N]
     available = eligible_free.sum(-1) + live  # = max(limit, live)
@@ -392,7 +422,8 @@ def update_positions(
 
     With d_k = mu~_k^obs - mu_k^mem this is eq. (update) literally; DESIGN section 5 uses the
     centroid-offset d_k of :func:`soft_displacement`.  ``t_modified`` becomes ``t`` on valid slots
-    where ``|eta_k * d_k| > threshold`` (metres) or ``touched`` is True.
+    where ``|eta_k * d_k| > threshold`` (metres) or ``touched`` is True.  A slot whose step
+    ``eta_k * d_k`` is NaN/inf does not move (bad input never enters the memory).
 
     Args:
         memory: memory TensorDict, batch ``*B``.
@@ -407,7 +438,8 @@ def update_positions(
     valid = memory.get("valid")
     mean = memory.get("mean")
     step = eta.unsqueeze(-1) * displacement
-    step = torch.where(valid.unsqueeze(-1), step, torch.zeros((), dtype=step.dtype, device=step.device))
+    keep = valid.unsqueeze(-1) & torch.isfinite(step.detach()).all(-1, keepdim=True)
+    step = torch.where(keep, step, torch.zeros((), dtype=step.dtype, device=step.device))
     out = memory.copy()
     out.set("mean", mean + step)
     moved = valid & (step.detach().norm(dim=-1) > threshold)
@@ -441,6 +473,10 @@ def update_existence(
     keep their existence exactly (an occluded / out-of-view Gaussian neither decays nor gains).
     ``valid`` likewise leaves free slots untouched.
 
+    Bad input: where the update is NaN (NaN evidence or gamma, negative evidence) the slot keeps
+    its existence; a NaN existence becomes 0, so :func:`prune` frees the slot.  Infinite
+    evidence saturates at ``1 - clamp``.
+
     Args:
         existence: [*B, N] in [0, 1].
         w: [*B, N] evidence (:func:`match_evidence`), >= 0.
@@ -455,13 +491,15 @@ def update_existence(
     e = existence.clamp(clamp, 1.0 - clamp)
     logit = torch.log(e) - torch.log1p(-e)
     new = torch.sigmoid(logit + gamma * torch.log(w + eps)).clamp(clamp, 1.0 - clamp)
+    old = torch.nan_to_num(existence.to(new.dtype), nan=0.0)
+    new = torch.where(torch.isnan(new), old, new)
     update = None
     if visibility_mask is not None:
         update = visibility_mask.to(torch.bool)
     if valid is not None:
         update = valid.to(torch.bool) if update is None else update & valid.to(torch.bool)
     if update is not None:
-        new = torch.where(update, new, existence.to(new.dtype))
+        new = torch.where(update, new, old)
     return new
 
 
@@ -474,7 +512,8 @@ def prune(memory: TensorDictBase, threshold: float = 0.1) -> Tuple[TensorDictBas
     """Free every valid slot with existence < threshold (paper: theta_e = 0.1).
 
     valid_k <- valid_k & (e_k >= threshold); freed slots are reset to the empty values
-    (:func:`reset_slots`).
+    (:func:`reset_slots`).  A valid slot holding NaN/inf in its existence or a Gaussian attribute
+    (a corrupted memory) is freed too and counted as pruned.
 
     Args:
         memory: memory TensorDict, batch ``*B``.
@@ -483,13 +522,15 @@ def prune(memory: TensorDictBase, threshold: float = 0.1) -> Tuple[TensorDictBas
         (memory, num_pruned [*B] int64).
     """
     valid = memory.get("valid")
-    freed = valid & (memory.get("existence").detach() < threshold)
+    keep = (memory.get("existence").detach() >= threshold) & _finite_slots(memory)  # NaN >= t is False
+    freed = valid & ~keep
     return reset_slots(memory, freed), freed.sum(-1)
 
 
 def cap(memory: TensorDictBase, max_live: int) -> Tuple[TensorDictBase, torch.Tensor]:
     """Keep at most ``max_live`` valid slots: drop the lowest-existence ones (ties: the higher
-    slot index is dropped first); dropped slots are reset to the empty values.
+    slot index is dropped first); dropped slots are reset to the empty values.  A NaN existence
+    ranks below every real one (dropped first).
 
     Args:
         memory: memory TensorDict, batch ``*B``.
@@ -498,7 +539,7 @@ def cap(memory: TensorDictBase, max_live: int) -> Tuple[TensorDictBase, torch.Te
         (memory, num_dropped [*B] int64).
     """
     valid = memory.get("valid")
-    e = memory.get("existence").detach().float()
+    e = torch.nan_to_num(memory.get("existence").detach().float(), nan=-1.0)
     key = torch.where(valid, e, torch.full_like(e, float("-inf")))
     order = torch.argsort(key, dim=-1, descending=True, stable=True)
     ar = torch.arange(valid.shape[-1], device=valid.device).expand_as(order)
