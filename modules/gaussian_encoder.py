@@ -79,7 +79,9 @@ def check_views(rgb, depth, seg, intrinsics, cam2world) -> None:
         )
     for key, x, n in (("intrinsics", intrinsics, 3), ("cam2world", cam2world, 4)):
         if x.shape != (*lead[:-2], n, n) or not torch.is_floating_point(x):
-            raise ValueError(f"('obs','{key}') must be float [B,V,{n},{n}] = {(*lead[:-2], n, n)}, got {x.dtype} {tuple(x.shape)}")
+            raise ValueError(
+                f"('obs','{key}') must be float [B,V,{n},{n}] = {(*lead[:-2], n, n)}, got {x.dtype} {tuple(x.shape)}"
+            )
         if not bool(torch.isfinite(x).all()):  # a few numbers per view: cheap
             raise ValueError(f"('obs','{key}') must be finite, got NaN/inf in {int((~torch.isfinite(x)).sum())} entries")
     if not bool(((intrinsics[..., 0, 0] > 0) & (intrinsics[..., 1, 1] > 0)).all()):

@@ -246,6 +246,36 @@ def test_cross_attention_over_an_all_masked_memory_is_finite():
     assert torch.isfinite(out).all() and (probs == 0).all()
 
 
+def test_visibility_reads_nan_depth_as_unknown_and_no_hit_as_visible():
+    from gm_rl.modules.memory_writer import visible_slots
+    from scenes import down_camera
+
+    k, c2w = down_camera(8, 8)
+    mean = torch.tensor([[[-0.6, 0.6, 0.1], [0.6, 0.6, 0.1], [-0.6, -0.6, 0.1], [0.6, -0.6, 0.1]]])  # one per quadrant
+    depth = torch.ones(1, 1, 8, 8)  # the table at 1 m: every point (z = 0.9 m) is in front of it
+    depth[..., :4, :4] = NAN  # image top-left = world (-x, +y)
+    depth[..., :4, 4:] = 0.0
+    depth[..., 4:, :4] = INF
+    valid = torch.ones(1, 4, dtype=torch.bool)
+    for dtype in (torch.float32, torch.float64):  # float64 cameras and depth are cast
+        vis = visible_slots(mean, valid, depth.to(dtype), k[None, None].to(dtype), c2w[None, None].to(dtype))
+        assert vis.tolist() == [[False, True, True, True]]
+
+
+def test_zero_quaternion_gives_finite_tokens(cfg):
+    from gm_rl.modules.gaussian_tokens import GaussianTokenizer
+
+    tok = GaussianTokenizer(cfg.memory, 16)
+    f = cfg.memory.feature_dim
+    quat = torch.zeros(1, 3, 4)
+    quat[0, 1] = torch.tensor([0.0, 0.0, 0.0, 2.0])
+    tokens = tok(torch.zeros(1, 3, 3), torch.full((1, 3, 3), -4.0), quat, torch.ones(1, 3, 1), torch.ones(1, 3, 3), torch.ones(1, 3, f))
+    assert torch.isfinite(tokens).all()
+    quat[0, 0] = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    torch.testing.assert_close(tok(torch.zeros(1, 3, 3), torch.full((1, 3, 3), -4.0), quat, torch.ones(1, 3, 1),
+                                   torch.ones(1, 3, 3), torch.ones(1, 3, f))[0, 0], tokens[0, 0])
+
+
 def test_memory_of_another_capacity_raises(cfg, modules):
     other = empty_memory(MemorySpec(capacity=256, feature_dim=cfg.memory.feature_dim), 1)
     with pytest.raises(ValueError, match=r"\('memory','valid'\) must be \[1, 512\] \(MemoryConfig capacity=512.*got \[1, 256\]"):
