@@ -24,7 +24,7 @@ finite. A frame without object tokens leaves the memory unchanged (``MemoryWrite
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from torchrl.data import Binary, Composite, Unbounded
@@ -94,6 +94,14 @@ class ReadQueries(TensorDictModuleBase):
         return tensordict
 
 
+TOKEN_KEYS = ("mean", "log_scale", "quat", "opacity", "color", "feature", "t_modified", "valid", "existence")
+
+
+def _select_slots(memory: TensorDictBase, slots: torch.Tensor) -> TensorDict:
+    """The entries of ``TOKEN_KEYS`` at slot indices ``slots`` [n] of a memory [B] of [B,N,...] -> [B] of [B,n,...]."""
+    return TensorDict({k: memory.get(k).index_select(1, slots) for k in TOKEN_KEYS}, batch_size=memory.batch_size)
+
+
 class GaussianMemory(TensorDictModuleBase):
     """Tokenize live and memory Gaussians, run UMA, and write the memory (see module docstring)."""
 
@@ -161,11 +169,19 @@ class GaussianMemory(TensorDictModuleBase):
 
         live_tokens = self.tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
         q_obs = pool_objects(live_tokens, live.get("group"), n_o) + self.tokenizer.pos_encoding(centroid)
-        mem_tokens, time_features = self.memory_tokens(memory, t)
+        # Only the slots occupied in some env of the batch are tokenized and attended: a free slot's
+        # logit is -1e9, so its attention weight is exactly 0 and leaving it out changes nothing
+        # but the cost (an empty memory, e.g. at the start of every episode, costs no tokens).
+        occupied = memory.get("valid").any(0).nonzero().squeeze(-1)
+        read = _select_slots(memory, occupied)
+        mem_tokens, read_time = self.memory_tokens(read, t)
         out = self.uma(
-            q_obs, obs_mask, tensordict.get(("uma", "read_queries")), mem_tokens, memory.get("valid"),
-            time_features, memory.get("existence"), centroid, object_centroid_of_slots(memory),
+            q_obs, obs_mask, tensordict.get(("uma", "read_queries")), mem_tokens, read.get("valid"),
+            read_time, read.get("existence"), centroid, object_centroid_of_slots(memory).index_select(1, occupied),
         )
+        match = out["match"].new_zeros(*out["match"].shape[:2], memory.get("valid").shape[-1])
+        out["match"] = match.index_copy(2, occupied, out["match"])  # [B,N_o,N], 0 on free slots
+        time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
         write = tensordict.get("write_memory", None)
         write = torch.ones_like(t, dtype=torch.bool) if write is None else write.reshape(-1).bool()
         visible = None

@@ -58,10 +58,10 @@ class TimeBiasedCrossAttention(nn.Module):
         k = torch.cat([k, self.null_kv[0].view(1, self.heads, 1, self.dk).expand(b, -1, -1, -1)], 2)
         v = torch.cat([v, self.null_kv[1].view(1, self.heads, 1, self.dk).expand(b, -1, -1, -1)], 2)
         bias = torch.where(valid, bias, torch.full_like(bias, NEG_INF))
-        bias = torch.cat([bias, torch.zeros_like(bias[:, :1])], 1)  # the null slot is always there
+        bias = torch.cat([bias, bias.new_zeros(b, 1)], 1)  # the null slot is always there (also when N = 0)
         logits = q @ k.transpose(-1, -2) / math.sqrt(self.dk) + bias[:, None, None, :]
         if query_bias is not None:
-            logits = logits + torch.cat([query_bias, torch.zeros_like(query_bias[..., :1])], -1).unsqueeze(1)
+            logits = logits + torch.cat([query_bias, query_bias.new_zeros(b, nq, 1)], -1).unsqueeze(1)
         probs = logits.softmax(-1)
         out = (probs @ v).transpose(1, 2).reshape(b, nq, -1)
         return self.out(out), probs[..., :n].mean(1)

@@ -202,3 +202,29 @@ def test_paper_sizes_run_forward_and_write_on_cpu():
     assert td["uma", "match"].shape == (1, 20, 32768)
     assert td["uma", "z_mem"].shape == (1, 64, 4096)
     assert 0 < memory["valid"].sum() <= 32768
+
+
+def test_reading_only_occupied_slots_equals_reading_all(parts):
+    """The forward pass attends only to slots occupied in some env of the batch; the full-memory
+    computation (every slot tokenized, free ones masked) gives the same read and match."""
+    from gm_rl.memory.ops import object_centroid_of_slots
+    from gm_rl.modules.gaussian_tokens import pool_objects
+
+    cfg, modules = parts
+    enc, read, gmem = modules
+    obs = enc(scene(batch=2))
+    memory = run(modules, obs, empty_memory(cfg.memory.spec(), 2), 0, cfg)["next", "memory"]
+    memory.get("valid")[1] = False  # env 1's memory empty: the batch mixes full and empty
+    assert 0 < int(memory.get("valid").any(0).sum()) < cfg.memory.capacity
+    td = run(modules, obs, memory, 1, cfg)
+    t = torch.ones(2, dtype=torch.long)
+    tokens, time_features = gmem.memory_tokens(memory, t)
+    live = td.get("live")  # the object tokens, as forward builds them
+    live_tokens = gmem.tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
+    q_obs = pool_objects(live_tokens, live.get("group"), cfg.encoder.max_objects)
+    q_obs = q_obs + gmem.tokenizer.pos_encoding(td["objects", "centroid"])
+    full = gmem.uma(q_obs, td["objects", "mask"], td["uma", "read_queries"], tokens, memory.get("valid"), time_features,
+                    memory.get("existence"), td["objects", "centroid"], object_centroid_of_slots(memory))
+    torch.testing.assert_close(td["uma", "z_mem"], full["z_mem"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(td["uma", "match"], full["match"], atol=1e-6, rtol=1e-5)
+    assert td["uma", "match"][1].abs().sum() == 0
