@@ -131,13 +131,7 @@ class SequenceBC:
         """Losses of one time step [B] after ``forward_step``; returns (dict of scalars, committed memory)."""
         p = self.cfg.policy
         mask = td.get("mask")
-        chunk_mask = td.get("chunk_mask") & mask.unsqueeze(-1)
-        parts = {
-            "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask,
-                                     noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True),
-            "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")),
-                                            mask, parts=True),
-        }
+        parts = self._head_parts(td)
         written = td.get(("next", "memory"))
         if p.memory:
             write = write_due(td.get("step_count").reshape(-1), td.get(("task", "subtask_done")).reshape(-1).bool(), p.write_every)
@@ -148,6 +142,17 @@ class SequenceBC:
         parts["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight, parts=True)
         parts["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before), parts=True)
         return self._reduce(parts), new_memory
+
+    def _head_parts(self, td: TensorDictBase) -> dict:
+        """(numerator, denominator) of the action and completion losses of one step [B]."""
+        mask = td.get("mask")
+        chunk_mask = td.get("chunk_mask") & mask.unsqueeze(-1)
+        return {
+            "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask,
+                                     noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True),
+            "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")),
+                                            mask, parts=True),
+        }
 
     def _reduce(self, parts: dict) -> dict:
         """{term: (numerator, denominator)} -> {term: numerator / denominator summed over ranks}."""
@@ -178,21 +183,54 @@ class SequenceBC:
             p.grad.copy_(flat[offset:offset + p.numel()].view_as(p))
             offset += p.numel()
 
-    def step(self, batch: TensorDictBase) -> dict:
-        """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window.
+    def _optimize(self, loss: torch.Tensor) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.world > 1:
+            self._sum_gradients()
+        torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
+        self.optimizer.step()
 
-        The diffusion noise is drawn for the whole batch from torch's global generator (seed it per
-        iteration for reproducible runs), before the batch is sharded over ranks."""
+    def _prepare(self, batch: TensorDictBase) -> TensorDictBase:
+        """Draw the diffusion noise for the whole (global) batch from torch's global generator (seed
+        it per iteration for reproducible runs), then take this rank's shard, on the device."""
         noise, k = self.head.draw_noise(*batch.shape)
         batch = batch.clone(False)
         batch.set("diffusion_noise", noise)
         batch.set("diffusion_k", k)
         if self.world > 1:
             if batch.shape[0] % self.world:
-                raise ValueError(f"batch of {batch.shape[0]} episodes cannot be split over {self.world} ranks; "
+                raise ValueError(f"batch of {batch.shape[0]} cannot be split over {self.world} ranks; "
                                  f"use a multiple of the world size")
             batch = batch[self.rank::self.world]
-        batch = batch.to(self.device)
+        return batch.to(self.device)
+
+    def single_step(self, batch: TensorDictBase) -> dict:
+        """One optimiser step on shuffled single steps [B] (``sample_steps``), each with an empty
+        memory: L_action + lambda_c L_complete (no memory term: nothing has been written).
+
+        For the memory-off model this *is* sequence-mode training (its memory is never written, so
+        steps are independent), at a fraction of the cost and with decorrelated batches; for the
+        full model it pre-trains everything but the memory's recurrence."""
+        batch = self._prepare(batch)
+        b = batch.shape[0]
+        td = batch.clone(False)
+        td.set("memory", empty_memory(self.cfg.memory.spec(), b, device=self.device))
+        td.set("write_memory", torch.zeros(b, 1, dtype=torch.bool, device=self.device))  # nothing reads a write
+        td = self.forward_step(td)
+        zero = torch.zeros((), device=self.device)
+        losses = self._reduce({**self._head_parts(td), "update": (zero, zero), "temporal": (zero, zero)})
+        self._optimize(self.weighted(losses))
+        totals = torch.stack([losses[k].detach().float() for k in LOSS_TERMS])
+        if self.world > 1:
+            dist.all_reduce(totals)
+        out = {k: float(v) for k, v in zip(LOSS_TERMS, totals)}
+        out["loss"] = float(self.weighted(out))
+        return out
+
+    def step(self, batch: TensorDictBase) -> dict:
+        """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
+        batch = self._prepare(batch)
         b, horizon = batch.shape
         memory = empty_memory(self.cfg.memory.spec(), b, device=self.device)
         totals, windows = torch.zeros(len(LOSS_TERMS), device=self.device), 0
@@ -208,12 +246,7 @@ class SequenceBC:
                 losses, memory = self.step_losses(td, memory, before)
                 window.append(losses)
             mean = {k: torch.stack([w[k] for w in window]).mean() for k in LOSS_TERMS}
-            self.optimizer.zero_grad(set_to_none=True)
-            self.weighted(mean).backward()
-            if self.world > 1:
-                self._sum_gradients()
-            torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip)
-            self.optimizer.step()
+            self._optimize(self.weighted(mean))
             totals += torch.stack([mean[k].detach().float() for k in LOSS_TERMS])
             windows += 1
         if self.world > 1:
@@ -221,6 +254,20 @@ class SequenceBC:
         out = {k: float(v) / windows for k, v in zip(LOSS_TERMS, totals)}
         out["loss"] = float(self.weighted(out))
         return out
+
+
+def sample_steps(episodes: list, pool: list, batch_size: int, generator: torch.Generator) -> TensorDictBase:
+    """``batch_size`` single steps [B] drawn uniformly over the steps of cached episodes ``pool``
+    (indices into ``episodes``), with ``step_count`` [B,1] = each step's index in its episode."""
+    lengths = torch.tensor([episodes[i].shape[0] for i in pool], dtype=torch.float64)
+    picks = torch.multinomial(lengths, batch_size, replacement=True, generator=generator)
+    steps = []
+    for p in picks.tolist():
+        t = int(torch.randint(episodes[pool[p]].shape[0], (1,), generator=generator))
+        step = episodes[pool[p]][t]
+        step.set("step_count", torch.tensor([t]))
+        steps.append(step)
+    return torch.stack(steps)
 
 
 def fit_normalizers(policy, episodes: list) -> None:

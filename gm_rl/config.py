@@ -29,6 +29,7 @@ class MemoryConfig:
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
+    tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
     label: bool = True  # carry ground-truth body labels for losses and metrics
 
     def spec(self) -> MemorySpec:

@@ -124,6 +124,8 @@ class GaussianMemory(TensorDictModuleBase):
         live = [("live", k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature", "valid", "group")]
         objects = [("objects", k) for k in ("centroid", "mask")]
         self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
+        if mem.tcp_relative:
+            self.in_keys.append(("obs", "proprio"))
         self.out_keys = [("uma", k) for k in ("z_mem", "match", "eta", "p_new", "inserted", "pruned")] + [
             ("next", *k) for k in self.mem_keys
         ]
@@ -132,8 +134,9 @@ class GaussianMemory(TensorDictModuleBase):
         """The env transform that makes ``("memory", ...)`` part of the env state (empty at reset)."""
         return memory_primer(self.cfg)
 
-    def memory_tokens(self, memory: TensorDictBase, t: torch.Tensor):
-        """Tokens [B,N,d] and PE_T^rel features [B,N,2N_T] of the memory at step ``t`` [B]."""
+    def memory_tokens(self, memory: TensorDictBase, t: torch.Tensor, origin: torch.Tensor | None = None):
+        """Tokens [B,N,d] and PE_T^rel features [B,N,2N_T] of the memory at step ``t`` [B] (with the
+        TCP-relative encoding when ``origin`` [B,3] is given)."""
         valid = memory.get("valid")
         quat = torch.where(valid.unsqueeze(-1), memory.get("quat"), memory.get("quat").new_tensor(IDENTITY_QUAT))
         time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
@@ -141,6 +144,8 @@ class GaussianMemory(TensorDictModuleBase):
             memory.get("mean"), memory.get("log_scale"), quat, memory.get("opacity"), memory.get("color"),
             memory.get("feature"), time_features,
         )
+        if origin is not None:
+            tokens = tokens + self.tokenizer.relative_encoding(memory.get("mean"), origin)
         return tokens, time_features
 
     def _check_inputs(self, tensordict: TensorDictBase, memory: TensorDictBase) -> None:
@@ -169,12 +174,23 @@ class GaussianMemory(TensorDictModuleBase):
 
         live_tokens = self.tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
         q_obs = pool_objects(live_tokens, live.get("group"), n_o) + self.tokenizer.pos_encoding(centroid)
+        origin = None
+        if self.cfg.memory.tcp_relative:  # the TCP position: proprio ends with the TCP pose (p, wxyz)
+            proprio = tensordict.get(("obs", "proprio"), None)
+            if proprio is None or proprio.shape[-1] < 7:
+                raise ValueError(
+                    "MemoryConfig.tcp_relative needs ('obs','proprio') [B,P] ending with the TCP pose (p, wxyz), "
+                    f"got {None if proprio is None else tuple(proprio.shape)}; set memory.tcp_relative=False "
+                    "for an agent without a TCP"
+                )
+            origin = proprio[..., -7:-4].to(centroid.dtype)
+            q_obs = q_obs + self.tokenizer.relative_encoding(centroid, origin)
         # Only the slots occupied in some env of the batch are tokenized and attended: a free slot's
         # logit is -1e9, so its attention weight is exactly 0 and leaving it out changes nothing
         # but the cost (an empty memory, e.g. at the start of every episode, costs no tokens).
         occupied = memory.get("valid").any(0).nonzero().squeeze(-1)
         read = _select_slots(memory, occupied)
-        mem_tokens, read_time = self.memory_tokens(read, t)
+        mem_tokens, read_time = self.memory_tokens(read, t, origin)
         out = self.uma(
             q_obs, obs_mask, tensordict.get(("uma", "read_queries")), mem_tokens, read.get("valid"),
             read_time, read.get("existence"), centroid, object_centroid_of_slots(memory).index_select(1, occupied),
@@ -184,15 +200,21 @@ class GaussianMemory(TensorDictModuleBase):
         time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
         write = tensordict.get("write_memory", None)
         write = torch.ones_like(t, dtype=torch.bool) if write is None else write.reshape(-1).bool()
-        visible = None
-        if self.cfg.memory.visibility_aware:
-            visible = visible_slots(
-                memory.get("mean"), memory.get("valid"), tensordict.get(("obs", "depth")),
-                tensordict.get(("obs", "intrinsics")), tensordict.get(("obs", "cam2world")),
+        if not bool(write.any()):  # nothing would land (e.g. single-step training): skip the write stream
+            zero = torch.zeros_like(t)
+            new_memory = memory.clone(False)
+            stats = dict(eta=torch.zeros_like(memory.get("existence")), p_new=torch.zeros_like(obs_mask, dtype=centroid.dtype),
+                         inserted=zero, pruned=zero)
+        else:
+            visible = None
+            if self.cfg.memory.visibility_aware:
+                visible = visible_slots(
+                    memory.get("mean"), memory.get("valid"), tensordict.get(("obs", "depth")),
+                    tensordict.get(("obs", "intrinsics")), tensordict.get(("obs", "cam2world")),
+                )
+            new_memory, stats = self.writer(
+                memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
             )
-        new_memory, stats = self.writer(
-            memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
-        )
         tensordict.set(("uma", "z_mem"), out["z_mem"])
         tensordict.set(("uma", "match"), out["match"])
         for key, value in stats.items():

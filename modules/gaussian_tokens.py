@@ -4,6 +4,13 @@ h is the Gaussian's appearance: its colour c (the degree-0 SH term of 3DGS) and 
 vector. The colour enters explicitly because instructions name objects by colour ("the red cube")
 and a frozen or freshly initialised encoder's features need not carry it.
 
+With ``MemoryConfig.tcp_relative`` object and memory tokens also get ``relative_encoding``: the
+position relative to the TCP, raw (in units of the controller's 0.1 m step, clipped) and as Fourier
+features. Beyond the paper, and why: a ``pd_ee_delta_pose`` action towards an object is that
+object's offset from the TCP, so tokens that carry the offset let attention read an action off the
+attended object instead of learning to subtract two world-frame encodings (the end-effector-centric
+inputs of point-cloud policies).
+
 Paper eq. (temporal_enc) for memory entries and the live-token form before eq. (obs_token); one
 ``GaussianTokenizer`` serves both, so observation and memory tokens live in the same space. The
 Fourier encodings are mapped to width d by linear projections (their raw widths differ from d).
@@ -19,6 +26,10 @@ from gm_rl.encodings import pe_3d, pe_3d_dim, pe_time, pe_time_relative
 from gm_rl.memory.ops import cov_vec6
 
 
+REL_UNIT = 0.1  # metres: one unit of pd_ee_delta_pose position action
+REL_BOX = (0.6, 0.6, 0.6)  # metres: half extent of the relative Fourier box
+
+
 class GaussianTokenizer(nn.Module):
     """Embed Gaussians [..., N] into tokens [..., N, d]."""
 
@@ -31,6 +42,21 @@ class GaussianTokenizer(nn.Module):
         self.proj_time = nn.Linear(2 * mem.time_bands, dim)
         self.register_buffer("low", torch.tensor(mem.workspace_low, dtype=torch.float32))
         self.register_buffer("high", torch.tensor(mem.workspace_high, dtype=torch.float32))
+        self.proj_rel = None
+        if mem.tcp_relative:
+            # zero-initialised (as ControlNet's added branches): an untrained model tokenizes, and so
+            # matches, exactly as without it; training grows the branch from there
+            self.proj_rel = nn.Linear(3 + pe_3d_dim(mem.pe_bands), dim)
+            nn.init.zeros_(self.proj_rel.weight)
+            nn.init.zeros_(self.proj_rel.bias)
+
+    def relative_encoding(self, points: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
+        """Encoding of positions relative to ``origin`` (the TCP): points [B,P,3], origin [B,3] metres,
+        world frame -> [B,P,d]: the offset in 0.1 m units (clipped to +-3) and its Fourier features
+        over a +-0.6 m box."""
+        offset = points - origin.unsqueeze(-2)
+        raw = (offset / REL_UNIT).clamp(-3.0, 3.0)
+        return self.proj_rel(torch.cat([raw, pe_3d(offset, tuple(-x for x in REL_BOX), REL_BOX, self.mem.pe_bands)], -1))
 
     def pos_encoding(self, mean: torch.Tensor) -> torch.Tensor:
         """PE_3D(mu) projected to d: mean [..., 3] metres -> [..., d]."""

@@ -14,7 +14,10 @@ def down_camera(height, width, eye=(0.0, 0.0, 1.0)):
 
 
 def scene(batch=1, views=2, size=32, boxes=((0.0, 0.0, 0.1, 0.08),), colors=((220, 30, 30),)):
-    """TensorDict [batch] with ("obs", rgb|depth|segmentation|intrinsics|cam2world).
+    """TensorDict [batch] with ("obs", rgb|depth|segmentation|intrinsics|cam2world|proprio).
+
+    ``proprio`` [batch, 25] is a Panda's layout (9 qpos, 9 qvel, TCP pose p + wxyz), all zero but
+    the TCP, 0.3 m above the origin pointing down.
 
     ``boxes``: (x, y, height, half_size) in metres; box i has frame-local id i + 1, the table 0.
     """
@@ -36,5 +39,6 @@ def scene(batch=1, views=2, size=32, boxes=((0.0, 0.0, 0.1, 0.08),), colors=((22
         segmentation=seg.expand(batch, views, size, size).clone(),
         intrinsics=k.expand(batch, views, 3, 3).clone(),
         cam2world=c2w.expand(batch, views, 4, 4).clone(),
+        proprio=torch.cat([torch.zeros(18), torch.tensor([0.0, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0])]).expand(batch, 25).clone(),
     )
     return TensorDict({"obs": obs}, batch_size=[batch])

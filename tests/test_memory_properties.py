@@ -158,7 +158,7 @@ def random_scene(seed, views, h, w, frac, ids):
     k[..., 1, :] *= h / 8
     seg = torch.tensor(ids)[torch.randint(0, len(ids), (1, views, h, w), generator=g)]
     obs = dict(rgb=torch.randint(0, 256, (1, views, h, w, 3), generator=g, dtype=torch.uint8), depth=depth,
-               segmentation=seg, intrinsics=k, cam2world=base["cam2world"])
+               segmentation=seg, intrinsics=k, cam2world=base["cam2world"], proprio=base["proprio"])
     return TensorDict({"obs": obs}, [1]), bad | ~((depth > 0) & (depth < MAX_DEPTH))
 
 

@@ -3,7 +3,7 @@ import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
 
-from gm_rl.bc import SequenceBC, action_chunks, cache_episode, collate
+from gm_rl.bc import SequenceBC, action_chunks, cache_episode, collate, sample_steps
 from gm_rl.config import as_dict, config_from_dict, get_config
 from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
 from gm_rl.memory.state import empty_memory
@@ -162,6 +162,27 @@ def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):
         torch.manual_seed(2)
         trainer.step(batch)
     assert loss() < before
+
+
+def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    batch = sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0))
+    assert batch.shape == (8,) and batch["step_count"].shape == (8, 1)
+    for i in range(8):  # each sampled row is the cached step its step_count names
+        t = int(batch["step_count"][i])
+        torch.testing.assert_close(batch["action_chunk"][i], episodes[0]["action_chunk"][t])
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3))
+    torch.manual_seed(2)
+    before = trainer.single_step(batch)
+    for _ in range(5):
+        torch.manual_seed(2)  # the same noise each time: a fixed batch
+        after = trainer.single_step(batch)
+    assert after["action"] < before["action"]
+    assert before["update"] == before["temporal"] == 0.0
 
 
 def test_policy_never_reads_privileged(cfg):
