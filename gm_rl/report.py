@@ -130,6 +130,7 @@ def write_report(run: Path, args, cfg, history: list, results: dict, train_minut
         f"Preset `{cfg.name}`, memory {'on' if cfg.policy.memory else 'off'}, tasks `{args.env_ids}`, "
         f"{args.cameras} {args.image_size}px, {demos_used if demos_used is not None else args.demos} demonstrations "
         f"(seed indices < {args.demos}, sub-tasks {args.demo_subtasks}), "
+        f"{getattr(args, 'pretrain_iterations', 0)} single-step iterations x {getattr(args, 'pretrain_batch', 0)} steps, then "
         f"{args.iterations} iterations x {args.batch_episodes} episodes, curriculum `{args.curriculum}`.", "",
         f"Wall time of this invocation (a resumed run counts from its restart): {train_minutes:.1f} min to the "
         f"end of training, {total_minutes:.1f} min in all.", "",

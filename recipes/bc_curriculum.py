@@ -8,9 +8,13 @@
 
 Top to bottom: (1) collect scripted-expert demonstrations if the dataset lacks them (resumable);
 (2) build the policy (``gm_rl.policy.make_policy``) and cache the frozen encoder's outputs per
-demonstration step; (3) train in sequence mode (``gm_rl.bc.SequenceBC``: whole episodes with the
-memory threaded through time, truncated BPTT) with a curriculum over ``num_subtasks`` (stage i
-samples episodes with at most ``curriculum[i]`` sub-tasks for its share of the iterations);
+demonstration step; (3) train: phase 1, ``--pretrain-iterations`` optimiser steps on shuffled single
+steps with an empty memory (``SequenceBC.single_step``: cheap, decorrelated batches; for the
+memory-off model this is the whole of its training, as its memory is never written), then phase 2,
+``--iterations`` passes in sequence mode (``SequenceBC.step``: whole episodes with the memory
+threaded through time, truncated BPTT) with a curriculum over ``num_subtasks`` (stage i samples
+episodes with at most ``curriculum[i]`` sub-tasks for its share of the phase-2 iterations;
+``metrics.csv`` marks phase-1 rows with stage 0);
 (4) evaluate with a TorchRL ``Collector`` on fresh seeds; (5) write ``report.md`` and PNG plots.
 Everything lands in ``runs/bc_curriculum/<run-name>/``: ``config.json``, ``metrics.csv``, wandb's
 offline run, ``checkpoint.pt`` (atomic, with a sha256; a killed run resumes from it when started
@@ -45,8 +49,10 @@ class Args:
     demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>_k<demo-subtasks>
     demo_workers: int = 2
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
-    curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the iterations
-    iterations: int = 40  # optimisation passes over a batch of whole episodes
+    pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
+    pretrain_batch: int = 64  # single steps per phase-1 batch
+    curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the phase-2 iterations
+    iterations: int = 40  # phase 2: optimisation passes over a batch of whole episodes
     batch_episodes: int = 4
     tbptt: int = 8
     lr: float = 1e-3
@@ -131,7 +137,7 @@ def main(argv=None):
     import torch
     from tqdm import tqdm
 
-    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers
+    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers, sample_steps
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict
     from gm_rl.data import DemoDataset, collect_demos
@@ -193,22 +199,29 @@ def main(argv=None):
         history, start_iter = state["history"], state["iteration"]
         print(f"resumed from {ckpt_path} at iteration {start_iter}")
     logger = reporting.open_wandb(run, args, cfg) if args.wandb and lead else None
-    bar = tqdm(range(start_iter, args.iterations), desc="bc", initial=start_iter, total=args.iterations,
-               disable=not lead)
+    total = args.pretrain_iterations + args.iterations
+    bar = tqdm(range(start_iter, total), desc="bc", initial=start_iter, total=total, disable=not lead)
     for it in bar:
-        stage = curriculum_stage(args.curriculum, it, args.iterations)
-        pool = [i for i, k in enumerate(subtasks) if k <= stage] or list(range(len(episodes)))
-        rng = random.Random(args.seed * 1_000_003 + it)  # batch choice depends only on (seed, iteration)
+        # batch choice and diffusion noise depend only on (seed, iteration): a resumed run repeats them
         torch.manual_seed(args.seed * 1_000_003 + it)
-        batch = collate([episodes[i] for i in rng.choices(pool, k=args.batch_episodes)])
         policy.train()
-        losses = trainer.step(batch)
-        row = dict(iteration=it + 1, stage=stage, steps=int(batch.get("mask").sum()), **losses)
+        if it < args.pretrain_iterations:  # phase 1: shuffled single steps, empty memory
+            stage = 0
+            batch = sample_steps(episodes, list(range(len(episodes))), args.pretrain_batch,
+                                 torch.Generator().manual_seed(args.seed * 1_000_003 + it))
+            losses, steps = trainer.single_step(batch), batch.shape[0]
+        else:  # phase 2: whole episodes, the memory threaded through time, with the curriculum
+            stage = curriculum_stage(args.curriculum, it - args.pretrain_iterations, args.iterations)
+            pool = [i for i, k in enumerate(subtasks) if k <= stage] or list(range(len(episodes)))
+            rng = random.Random(args.seed * 1_000_003 + it)
+            batch = collate([episodes[i] for i in rng.choices(pool, k=args.batch_episodes)])
+            losses, steps = trainer.step(batch), int(batch.get("mask").sum())
+        row = dict(iteration=it + 1, stage=stage, steps=steps, **losses)
         history.append(row)
         bar.set_postfix(loss=f"{losses['loss']:.3f}", act=f"{losses['action']:.3f}", k=stage)
         if logger is not None:
             logger.log(row, step=it + 1)
-        if lead and ((it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations):
+        if lead and ((it + 1) % args.ckpt_every == 0 or it + 1 == total):
             save_checkpoint(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), iteration=it + 1,
                                  history=history, config=as_dict(cfg), args=asdict(args)), ckpt_path)
             reporting.write_csv(run / "metrics.csv", history)

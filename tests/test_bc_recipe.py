@@ -24,16 +24,17 @@ def test_tiny_end_to_end_run_and_resume(tmp_path):
     recipe = load_recipe()
     common = ["--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--demo-dir", str(tmp_path / "demos"),
               "--out", str(tmp_path / "runs"), "--run-name", "t", "--image-size", "32", "--cameras", "two_view",
-              "--batch-episodes", "2", "--tbptt", "8", "--ckpt-every", "1", "--eval-episodes", "1",
+              "--batch-episodes", "2", "--tbptt", "8", "--pretrain-iterations", "1", "--pretrain-batch", "4",
+              "--ckpt-every", "1", "--eval-episodes", "1",
               "--eval-subtasks", "2", "--steps-per-subtask", "4", "--no-wandb",
               "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
-    results = recipe.main(common + ["--iterations", "2"])
+    results = recipe.main(common + ["--iterations", "1"])
     run = tmp_path / "runs" / "t"
     assert len(results["GM-HiddenBin-v1/2"]["episodes"]) == 1
     for name in ("report.md", "metrics.csv", "checkpoint.pt", "eval.json", "learning_curves.png", "success.png"):
         assert (run / name).exists(), name
     assert "GM-HiddenBin-v1" in (run / "report.md").read_text()
-    recipe.main(common + ["--iterations", "3"])  # resumes at iteration 2, trains one more
+    recipe.main(common + ["--iterations", "2"])  # resumes at iteration 2, trains one more
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     assert json.loads((run / "config.json").read_text())["config"]["memory"]["capacity"] == 256

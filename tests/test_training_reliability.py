@@ -24,13 +24,15 @@ pytestmark = pytest.mark.sim
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = str(ROOT / "recipes" / "bc_curriculum.py")
-ITERATIONS = 6
+PRETRAIN, ITERATIONS = 2, 6  # phase 1 (single steps) then phase 2 (sequences): both are resumed through
+TOTAL = PRETRAIN + ITERATIONS
 
 
 def recipe_args(tmp, run_name):
     return ["--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--demo-dir", str(tmp / "demos"),
             "--out", str(tmp / "runs"), "--run-name", run_name, "--image-size", "32", "--cameras", "two_view",
             "--batch-episodes", "2", "--tbptt", "8", "--ckpt-every", "1", "--eval-episodes", "0", "--no-wandb",
+            "--pretrain-iterations", str(PRETRAIN), "--pretrain-batch", "4",
             "--iterations", str(ITERATIONS), "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
 
 
@@ -78,12 +80,12 @@ def test_sigkill_at_a_random_point_resumes_to_bitwise_the_same_weights(baseline)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     killed_at = load_checkpoint(str(ckpt))["iteration"]
-    assert killed_at < ITERATIONS, f"the kill ({delay:.2f} s after the first checkpoint) came after the run ended"
+    assert killed_at < TOTAL, f"the kill ({delay:.2f} s after the first checkpoint) came after the run ended"
     out = run_recipe(tmp, "killed", "--no-collect")
     assert out.returncode == 0, out.stderr[-3000:]
     assert f"resumed from {ckpt} at iteration {killed_at}" in out.stdout
     resumed = load_checkpoint(str(ckpt))
-    assert resumed["iteration"] == reference["iteration"] == ITERATIONS
+    assert resumed["iteration"] == reference["iteration"] == TOTAL
     assert_same_tensors(resumed["policy"], reference["policy"])
     assert [r["loss"] for r in resumed["history"]] == [r["loss"] for r in reference["history"]]
     ref_opt, res_opt = reference["optimizer"]["state"], resumed["optimizer"]["state"]
@@ -100,7 +102,7 @@ def test_data_parallel_two_processes_match_one(baseline):
     assert out.returncode == 0, out.stderr[-3000:]
     ddp = load_checkpoint(str(tmp / "runs" / "ddp" / "checkpoint.pt"))
     # same global batch, same noise per sample: equal up to float summation order
-    assert len(ddp["history"]) == len(reference["history"]) == ITERATIONS
+    assert len(ddp["history"]) == len(reference["history"]) == TOTAL
     for a, b in zip(ddp["history"], reference["history"]):
         for term in ("action", "complete", "update", "temporal"):
             assert a[term] == pytest.approx(b[term], rel=1e-4, abs=1e-6), term
