@@ -34,9 +34,12 @@ it on load. One collection per dataset at a time.
 from __future__ import annotations
 
 import json
+import logging
 import os
+import pickle
 import re
 import shutil
+import signal
 import time
 import uuid
 from pathlib import Path
@@ -53,6 +56,7 @@ NEXT_KEYS = ("reward", "done", "terminated", "truncated", "success", ("task", "s
 INSTRUCTION = ("task", "instruction")
 INSTRUCTION_INDEX = ("task", "instruction_index")
 DEPTH_SCALE = 1000.0  # uint16 millimetres
+log = logging.getLogger(__name__)
 
 
 class CorruptEpisodeError(RuntimeError):
@@ -563,18 +567,20 @@ def _exit_with_parent(parent: int, period: float = 2.0) -> None:
     threading.Thread(target=watch, daemon=True, name="exit-with-parent").start()
 
 
-def _worker_main(config: dict, indices: list, queue) -> None:
-    """Entry point of a spawned worker: results and any traceback go back through ``queue``."""
+def _worker_main(config: dict, indices: list, conn) -> None:
+    """Entry point of a spawned worker: results and any traceback go back through ``conn``, the
+    write end of a pipe of its own (see ``_run_parallel`` for why not a shared queue)."""
     import traceback
 
     torch.set_num_threads(1)
     _exit_with_parent(os.getppid())
     try:
-        run_worker(config, indices, lambda r: queue.put(("result", r)))
-        queue.put(("finished", None))
+        run_worker(config, indices, lambda r: conn.send(("result", r)))
+        conn.send(("finished", None))
     except BaseException:  # noqa: BLE001  the parent re-raises it with the worker's traceback
-        queue.put(("error", traceback.format_exc()))
-
+        conn.send(("error", traceback.format_exc()))
+    finally:
+        conn.close()
 
 
 def _open_dataset(config: dict) -> dict:
@@ -606,48 +612,153 @@ def _split_work(todo: list, workers: int, num_subtasks) -> list:
     return [chunk for chunk in (todo[w::workers] for w in range(workers)) if chunk]
 
 
-def _run_parallel(config: dict, chunks: list, on_result) -> None:
-    """Spawn one worker per chunk; forward results; re-raise the first worker error."""
+class WorkerCrashError(RuntimeError):
+    """A collection worker kept dying (signal, segfault, exit without reporting) past its restarts."""
+
+
+def _exit_reason(code) -> str:
+    if code is None:
+        return "still running but its pipe closed"
+    if code < 0:
+        try:
+            return f"killed by signal {signal.Signals(-code).name} (exit code {code})"
+        except ValueError:
+            return f"killed by signal {-code} (exit code {code})"
+    return f"exit code {code}"
+
+
+def _result_from_disk(root, index: int) -> dict | None:
+    """The ``collect_episode`` result of an index a dead worker settled on disk but never reported."""
+    ep_dir = episodes_dir(root) / episode_name(index)
+    if (ep_dir / "meta.json").exists():
+        meta = json.loads((ep_dir / "meta.json").read_text())
+        return dict(index=index, seed=meta["seed"], length=meta["length"], success=meta["success"],
+                    num_subtasks=meta.get("requested_num_subtasks"), written=True,
+                    bytes=meta["bytes_per_step"] * meta["length"])
+    failed = episodes_dir(root) / f"{episode_name(index)}.failed.json"
+    if failed.exists():
+        return dict(json.loads(failed.read_text()), written=False, bytes=0)
+    return None
+
+
+class _Slot:
+    """One chunk of seed indices and the worker process currently collecting what is left of it."""
+
+    def __init__(self, chunk: list):
+        self.remaining = list(chunk)  # in collection order; shrinks as results arrive
+        self.restarts, self.proc, self.conn, self.done = 0, None, None, False
+
+
+def _run_parallel(config: dict, chunks: list, on_result, max_restarts: int = 3) -> None:
+    """Spawn one worker per chunk; forward results; re-raise the first worker error.
+
+    A worker that dies without reporting all its indices (killed by a signal, a segfault in the
+    simulator, any exit before ``"finished"``) is a fault, not a bug: the indices it settled on disk
+    but never reported are read back from disk, its half-written ``.tmp-*`` episode is removed, and a
+    new worker is spawned on the rest, at most ``max_restarts`` times per chunk; then
+    ``WorkerCrashError`` names the indices left and the exit code. A Python exception inside the
+    collection is reported by the worker and re-raised here at once (a bug: a restart would repeat it).
+
+    Each worker has a pipe of its own rather than one shared queue: a worker killed while holding a
+    shared queue's write lock would block every other worker's reports forever, and its end of a pipe
+    closes when it dies, so the death shows up at once as EOF.
+    """
     import multiprocessing as mp
-    import queue as queue_lib
+    from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")
-    results = ctx.Queue()
-    procs = [ctx.Process(target=_worker_main, args=(config, chunk, results), daemon=True) for chunk in chunks]
-    for p in procs:
-        p.start()
-    running = len(procs)
+    slots = [_Slot(chunk) for chunk in chunks]
+
+    def start(slot: _Slot) -> None:
+        reader, writer = ctx.Pipe(duplex=False)
+        slot.proc = ctx.Process(target=_worker_main, args=(config, list(slot.remaining), writer), daemon=True)
+        slot.proc.start()
+        writer.close()  # the child holds the only write end now, so its death gives EOF here
+        slot.conn = reader
+
+    def settle(slot: _Slot) -> None:
+        """The worker of ``slot`` is gone (EOF, or dead): account for its work, restart or give up."""
+        slot.conn.close()
+        slot.proc.join(timeout=10)
+        if slot.proc.is_alive():  # its pipe broke but it runs on: stop it before another takes its indices
+            slot.proc.kill()
+            slot.proc.join(timeout=10)
+        code, pid = slot.proc.exitcode, slot.proc.pid
+        for path in episodes_dir(config["out"]).glob(f".tmp-*-{pid}-*"):
+            shutil.rmtree(path, ignore_errors=True)  # its unfinished episode (only it wrote with its pid)
+        for index in sorted(set(slot.remaining) & completed_indices(config["out"])):
+            result = _result_from_disk(config["out"], index)  # written, then killed before reporting
+            if result is not None:
+                on_result(result)
+                slot.remaining.remove(index)
+        if not slot.remaining:
+            slot.done = True
+            return
+        left = f"{len(slot.remaining)} seed indices {_short(slot.remaining)}"
+        if slot.restarts >= max_restarts:
+            raise WorkerCrashError(
+                f"collection worker (pid {pid}) died, {_exit_reason(code)}, with {left} not collected, after "
+                f"{slot.restarts} restart(s) of this chunk (max_restarts={max_restarts}); what is on disk is kept, "
+                "rerun collect_demos to resume")
+        slot.restarts += 1
+        log.warning("collection worker (pid %s) died, %s, with %s left; restarting it (restart %d of %d)",
+                    pid, _exit_reason(code), left, slot.restarts, max_restarts)
+        start(slot)
+
+    for slot in slots:
+        start(slot)
     try:
-        while running:
-            try:
-                kind, payload = results.get(timeout=5.0)
-            except queue_lib.Empty:
-                if not any(p.is_alive() for p in procs):
-                    raise RuntimeError("a collection worker died without reporting (killed?); rerun to resume") from None
-                continue
-            if kind == "result":
-                on_result(payload)
-            elif kind == "finished":
-                running -= 1
-            else:
-                raise RuntimeError(f"collection worker failed:\n{payload}")
+        while not all(slot.done for slot in slots):
+            active = {slot.conn: slot for slot in slots if not slot.done}
+            ready = wait(list(active), timeout=5.0)
+            for conn in ready:
+                slot = active[conn]
+                try:
+                    kind, payload = conn.recv()
+                except (EOFError, OSError, pickle.UnpicklingError):  # died (maybe mid-message)
+                    settle(slot)
+                    continue
+                if kind == "result":
+                    slot.remaining.remove(payload["index"])
+                    on_result(payload)
+                elif kind == "finished":
+                    slot.done = True
+                    conn.close()
+                    slot.proc.join(timeout=30)
+                else:
+                    raise RuntimeError(f"collection worker failed:\n{payload}")
+            if not ready:
+                # EOF normally signals a death; this also covers a dead worker whose pipe end some
+                # process of its own still holds open
+                for slot in active.values():
+                    if not slot.proc.is_alive() and not slot.conn.poll():
+                        settle(slot)
     finally:
-        for p in procs:
-            if p.is_alive():
-                p.terminate()
-            p.join(timeout=30)
+        for slot in slots:
+            if slot.proc is not None and slot.proc.is_alive():
+                slot.proc.terminate()
+            if slot.proc is not None:
+                slot.proc.join(timeout=30)
+
+
+def _short(indices: list, limit: int = 20) -> str:
+    shown = ", ".join(map(str, indices[:limit]))
+    return f"[{shown}{', ...' if len(indices) > limit else ''}]"
 
 
 def collect_demos(out, env_id: str, episodes: int, *, num_subtasks=None, cameras: str = "three_view", image_size=128,
                   workers: int = 2, seed: int = 0, only_success: bool = True, max_episode_steps: int | None = None,
                   control_mode: str = "pd_ee_delta_pose", policy_factory=expert_policy, env_kwargs: dict | None = None,
-                  progress: bool = True) -> dict:
+                  progress: bool = True, max_restarts: int = 3) -> dict:
     """Collect seed indices ``0..episodes-1`` of ``env_id`` into dataset ``out``; resumable.
 
     Seed index i always uses seed ``seed + i`` and sub-task count ``schedule(num_subtasks, i)``, so a
     rerun writes exactly the indices not yet on disk (neither an episode nor a failure record).
     ``workers=0`` collects in this process; otherwise ``workers`` spawned processes each build their
     own env. ``policy_factory(env, seed) -> policy`` must be picklable (a module-level function).
+    A worker that dies (signal, segfault) is restarted on its unfinished indices, at most
+    ``max_restarts`` times per worker's chunk (``WorkerCrashError`` after that); a Python exception
+    in a worker is re-raised at once.
     Returns the run summary (also appended to ``dataset.json``'s ``runs``).
     """
     config = dict(out=str(out), env_id=env_id, num_subtasks=num_subtasks, cameras=cameras, image_size=image_size,
@@ -669,7 +780,7 @@ def collect_demos(out, env_id: str, episodes: int, *, num_subtasks=None, cameras
         if workers <= 0:
             run_worker(config, todo, on_result)
         else:
-            _run_parallel(config, _split_work(todo, workers, num_subtasks), on_result)
+            _run_parallel(config, _split_work(todo, workers, num_subtasks), on_result, max_restarts)
     finally:
         bar.close()
     summary = _summarize(results, episodes - len(todo), time.time() - start, out)
