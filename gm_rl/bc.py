@@ -101,7 +101,8 @@ def _distributed() -> bool:
 
 
 class SequenceBC:
-    """One optimisation pass over a [B, T] batch: ``step(batch) -> dict of mean losses``.
+    """Optimiser steps on demonstrations: ``step(batch [B, T])`` (sequence mode, one step per tbptt
+    window) and ``single_step(batch [B])`` (shuffled single steps); each returns a dict of mean losses.
 
     Under an initialised ``torch.distributed`` process group, ``step`` takes the *global* batch
     (the same on every rank) and trains on this rank's shard (module docstring)."""

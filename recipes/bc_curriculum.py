@@ -146,8 +146,9 @@ def main(argv=None):
 
     rank, world, device = init_distributed(args.device)
     lead = rank == 0  # the one process that collects, writes files and evaluates
-    if args.batch_episodes % world:
-        raise ValueError(f"--batch-episodes {args.batch_episodes} must be a multiple of the world size {world}")
+    for flag, value in (("--batch-episodes", args.batch_episodes), ("--pretrain-batch", args.pretrain_batch)):
+        if value % world:
+            raise ValueError(f"{flag} {value} is the global batch: it must be a multiple of the world size {world}")
     run = Path(args.out) / args.run_name
     run.mkdir(parents=True, exist_ok=True)
     cfg = recipe_config(args)
