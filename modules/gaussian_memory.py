@@ -197,7 +197,6 @@ class GaussianMemory(TensorDictModuleBase):
         )
         match = out["match"].new_zeros(*out["match"].shape[:2], memory.get("valid").shape[-1])
         out["match"] = match.index_copy(2, occupied, out["match"])  # [B,N_o,N], 0 on free slots
-        time_features = self.tokenizer.time_features(memory.get("t_modified"), t)
         write = tensordict.get("write_memory", None)
         write = torch.ones_like(t, dtype=torch.bool) if write is None else write.reshape(-1).bool()
         if not bool(write.any()):  # nothing would land (e.g. single-step training): skip the write stream
@@ -206,6 +205,7 @@ class GaussianMemory(TensorDictModuleBase):
             stats = dict(eta=torch.zeros_like(memory.get("existence")), p_new=torch.zeros_like(obs_mask, dtype=centroid.dtype),
                          inserted=zero, pruned=zero)
         else:
+            time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
             visible = None
             if self.cfg.memory.visibility_aware:
                 visible = visible_slots(
