@@ -20,8 +20,8 @@ Everything lands in ``runs/bc_curriculum/<run-name>/``: ``config.json``, ``metri
 offline run, ``checkpoint.pt`` (atomic, with a sha256; a killed run resumes from it when started
 again with the same command), ``eval.json``, ``report.md``, ``*.png``.
 
-Under ``torchrun`` (``WORLD_SIZE`` > 1) the run is data-parallel: gloo on CPU, NCCL when CUDA is
-present; ``--batch-episodes`` is the global batch, split over the ranks (``gm_rl.bc``); rank 0
+Under ``torchrun`` (``WORLD_SIZE`` > 1) the run is data-parallel: gloo on CPU, NCCL with
+``--device cuda``; ``--batch-episodes`` is the global batch, split over the ranks (``gm_rl.bc``); rank 0
 alone collects demonstrations, writes files and evaluates. Multi-node: the same command on every
 node with ``--nnodes=N --node-rank=i --rdzv-backend=c10d --rdzv-endpoint=HOST:PORT``.
 """
@@ -204,17 +204,18 @@ def main(argv=None):
     bar = tqdm(range(start_iter, total), desc="bc", initial=start_iter, total=total, disable=not lead)
     for it in bar:
         # batch choice and diffusion noise depend only on (seed, iteration): a resumed run repeats them
-        torch.manual_seed(args.seed * 1_000_003 + it)
+        iter_seed = args.seed * 1_000_003 + it
+        torch.manual_seed(iter_seed)
         policy.train()
         if it < args.pretrain_iterations:  # phase 1: shuffled single steps, empty memory
             stage = 0
             batch = sample_steps(episodes, list(range(len(episodes))), args.pretrain_batch,
-                                 torch.Generator().manual_seed(args.seed * 1_000_003 + it))
+                                 torch.Generator().manual_seed(iter_seed))
             losses, steps = trainer.single_step(batch), batch.shape[0]
         else:  # phase 2: whole episodes, the memory threaded through time, with the curriculum
             stage = curriculum_stage(args.curriculum, it - args.pretrain_iterations, args.iterations)
             pool = [i for i, k in enumerate(subtasks) if k <= stage] or list(range(len(episodes)))
-            rng = random.Random(args.seed * 1_000_003 + it)
+            rng = random.Random(iter_seed)
             batch = collate([episodes[i] for i in rng.choices(pool, k=args.batch_episodes)])
             losses, steps = trainer.step(batch), int(batch.get("mask").sum())
         row = dict(iteration=it + 1, stage=stage, steps=steps, **losses)
