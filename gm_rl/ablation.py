@@ -1,0 +1,247 @@
+"""The ablation grid of the paper's Table "Ablation study" (``tab:ablation``), as pure functions.
+
+A *variant* is a list of ``recipes/bc_curriculum.py`` arguments (mostly ``--set`` config
+overrides); a *cell* is one bc_curriculum run: variant x task x seed, trained once with the
+curriculum and evaluated at every horizon (number of sub-tasks) of the grid. ``recipes/ablation.py``
+runs the cells; this module names them, decides whether one is finished, and turns their
+``eval.json`` files into the paper-style table. Nothing here imports torch or the simulator.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from pathlib import Path
+
+# name -> bc_curriculum arguments, in the paper's table order (tab:ablation; the 2D-token rows are
+# the "2D vs 3D memory" rows of its LIBERO / VLABench tables). ``full`` is the recipe's default:
+# MLP-modulated eta, soft existence, visibility-aware existence (DESIGN section 5), UMA, 3 views.
+# Capacities: the paper's 4K..64K (default 32K) scaled to the tiny recipe's default of 1024.
+CAPACITIES = (128, 256, 512, 1024, 2048)
+DEFAULT_CAPACITY = 1024
+
+VARIANTS: dict[str, list[str]] = {
+    "no_memory": ["--set", "policy.memory=False"],
+    "token2d": ["--set", "policy.memory_type=token2d"],
+    "token2d_merge": ["--set", "policy.memory_type=token2d", "--set", "memory.token_consolidation=merge"],
+    # the "Passive -> active" rows are a cumulative ladder: soft existence is off until its own row
+    "fixed_eta": ["--set", "memory.fixed_eta=0.3", "--set", "memory.soft_existence=False"],
+    "learned_eta": ["--set", "memory.eta_mode=evidence", "--set", "memory.soft_existence=False"],
+    "mlp_eta": ["--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=False"],
+    "soft_existence": ["--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=True",
+                       "--set", "memory.visibility_aware=False"],
+    "full": [],
+    "decoupled": ["--set", "uma.readout=decoupled"],
+    "two_view": ["--cameras", "two_view"],
+    **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
+}
+
+# The table's layout: (group title or None, [(variant, row label)]), the paper's rows; the reference
+# row (``full``) is repeated in each group as the paper does.
+LAYOUT: list[tuple[str | None, list[tuple[str, str]]]] = [
+    (None, [("no_memory", "no memory (same backbone and heads)")]),
+    ("2D vs 3D memory", [("token2d", "2D token memory"), ("token2d_merge", "2D token memory, merged tokens"),
+                         ("full", "3D Gaussian memory (full)")]),
+    ("Passive → active memory", [
+        ("fixed_eta", "+ 3D Gaussian memory (fixed η = 0.3)"),
+        ("learned_eta", "+ learned η (active update gate)"),
+        ("mlp_eta", "+ MLP-modulated η (full active gate)"),
+        ("soft_existence", "+ soft existence management"),
+        ("full", "+ visibility-aware existence (full, default)"),
+    ]),
+    ("Unified vs decoupled read/write", [("decoupled", "decoupled (separate match + readout)"),
+                                         ("full", "UMA (unified read/write, full)")]),
+    ("View count", [("two_view", "2 views"), ("full", "3 views (full, default)")]),
+    ("Memory capacity", [(f"capacity_{n}", f"{n} Gaussians" + (" (default)" if n == DEFAULT_CAPACITY else ""))
+                         for n in CAPACITIES]),
+]
+
+SEP = "__"  # run names: <variant>__<task>__s<seed>
+
+
+def parse_list(text: str, cast=str) -> list:
+    """``"a,b,,c"`` -> ``[cast(a), cast(b), cast(c)]``."""
+    return [cast(part.strip()) for part in str(text).split(",") if part.strip()]
+
+
+def select_variants(spec: str | None) -> list[str]:
+    """Variant names from a comma list (``None``/``"all"``: every variant, in table order);
+    the result follows the table order whatever the order asked for."""
+    if spec is None or spec.strip() in ("", "all"):
+        return list(VARIANTS)
+    asked = parse_list(spec)
+    unknown = [v for v in asked if v not in VARIANTS]
+    if unknown:
+        raise KeyError(f"unknown ablation variant(s) {unknown}; expected some of {list(VARIANTS)}")
+    return [v for v in VARIANTS if v in asked]
+
+
+def cell_run_name(variant: str, task: str, seed: int) -> str:
+    """The bc_curriculum ``--run-name`` of a cell (one run serves all horizons)."""
+    return f"{variant}{SEP}{task}{SEP}s{int(seed)}"
+
+
+def eval_key(task: str, horizon: int) -> str:
+    """bc_curriculum's ``eval.json`` key: ``"<env_id>/<num_subtasks>"``."""
+    return f"{task}/{int(horizon)}"
+
+
+def cells(variants, tasks, horizons, seeds) -> list[dict]:
+    """One spec per variant x task x seed (variant-major, in the order given): a cell trains once and
+    is evaluated at every horizon. Keys: variant, task, seed, horizons, run_name, keys (eval.json)."""
+    horizons = tuple(sorted({int(h) for h in horizons}))
+    if not horizons:
+        raise ValueError("an ablation grid needs at least one horizon")
+    out = []
+    for variant in variants:
+        for task in tasks:
+            for seed in seeds:
+                out.append(dict(variant=variant, task=task, seed=int(seed), horizons=horizons,
+                                run_name=cell_run_name(variant, task, seed),
+                                keys=[eval_key(task, h) for h in horizons]))
+    return out
+
+
+def read_eval(run_dir) -> dict | None:
+    """A run's ``eval.json`` (None when missing or unreadable, e.g. half-written)."""
+    path = Path(run_dir) / "eval.json"
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def cell_done(run_dir, keys) -> bool:
+    """True when the run's ``eval.json`` exists and has a success rate for every key."""
+    results = read_eval(run_dir)
+    if not isinstance(results, dict):
+        return False
+    return all(isinstance(results.get(k), dict) and "success_rate" in results[k] for k in keys)
+
+
+def cell_results(cell: dict, run_dir) -> list[dict]:
+    """Long-format rows (one per horizon) of a finished cell: variant, task, horizon, seed,
+    success (0..1), episodes. Horizons missing from eval.json are left out."""
+    results = read_eval(run_dir) or {}
+    rows = []
+    for h, key in zip(cell["horizons"], cell["keys"]):
+        if key in results and "success_rate" in results[key]:
+            rows.append(dict(variant=cell["variant"], task=cell["task"], horizon=int(h), seed=int(cell["seed"]),
+                             success=float(results[key]["success_rate"]),
+                             episodes=len(results[key].get("episodes", []))))
+    return rows
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    mean = sum(values) / len(values)
+    return mean, math.sqrt(sum((v - mean) ** 2 for v in values) / len(values))  # population std over seeds
+
+
+def summarise(results: list[dict]) -> list[dict]:
+    """Mean and std (population, over seeds) of the success rate per variant x task x horizon.
+
+    ``results``: long-format rows (``cell_results``). Returns rows with variant, task, horizon,
+    mean, std (0..1), seeds (the count) and episodes (total), in first-seen order of
+    (variant, task, horizon)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in results:
+        groups.setdefault((r["variant"], r["task"], int(r["horizon"])), []).append(r)
+    rows = []
+    for (variant, task, horizon), rs in groups.items():
+        mean, std = _mean_std([float(r["success"]) for r in rs])
+        rows.append(dict(variant=variant, task=task, horizon=horizon, mean=mean, std=std, seeds=len(rs),
+                         episodes=sum(int(r.get("episodes", 0)) for r in rs)))
+    return rows
+
+
+def _short(task: str) -> str:
+    return task.removeprefix("GM-").removesuffix("-v1")
+
+
+def markdown_table(rows: list[dict], *, columns=None, budget: str | None = None, failed=(), variants=None) -> str:
+    """The paper's table in markdown: rows = variants (grouped and labelled as in tab:ablation),
+    columns = task / horizon, cells "mean ± std" success in % over seeds (a single seed: the value
+    and "(1 seed)"), "–" where no result exists yet, "failed" for cells in ``failed``
+    ((variant, task) pairs); the Δ column is the mean over columns of the difference to
+    ``no_memory`` in points (as the paper's Δ), where both have every column.
+
+    ``columns``: [(task, horizon), ...] (default: those in ``rows``, sorted by task then horizon);
+    ``budget``: a line printed above the table (what the numbers were trained and evaluated with);
+    ``variants``: the rows to show, with or without results (default: those in ``rows``)."""
+    by = {(r["variant"], r["task"], int(r["horizon"])): r for r in rows}
+    if columns is None:
+        tasks = list(dict.fromkeys(r["task"] for r in rows))
+        columns = [(t, h) for t in tasks for h in sorted({int(r["horizon"]) for r in rows if r["task"] == t})]
+    columns = [(t, int(h)) for t, h in columns]
+    failed = {tuple(f) for f in failed}
+    present = list(dict.fromkeys([*(variants or []), *(r["variant"] for r in rows), *(v for v, _ in failed)]))
+
+    def cell(variant, task, h):
+        r = by.get((variant, task, h))
+        if r is None:
+            return "failed" if (variant, task) in failed else "–"
+        if r["seeds"] == 1:
+            return f"{100 * r['mean']:.1f} (1 seed)"
+        return f"{100 * r['mean']:.1f} ± {100 * r['std']:.1f}"
+
+    def delta(variant):
+        if variant == "no_memory":
+            return "–"
+        pairs = [(by.get((variant, t, h)), by.get(("no_memory", t, h))) for t, h in columns]
+        if not pairs or any(a is None or b is None for a, b in pairs):
+            return "–"
+        d = 100 * sum(a["mean"] - b["mean"] for a, b in pairs) / len(pairs)
+        return f"{d:+.1f}"
+
+    header = ["configuration", *[f"{_short(t)} k={h}" for t, h in columns], "Δ"]
+    lines = [f"| {' | '.join(header)} |", "|" + "---|" * len(header)]
+    empty = [""] * (len(columns) + 1)
+    groups = []  # the layout's groups that show something beyond the reference row
+    for title, entries in LAYOUT:
+        entries = [(v, label) for v, label in entries if v in present]
+        if entries and (title is None or any(v != "full" for v, _ in entries)):
+            groups.append((title, entries))
+    if "full" in present and not any(v == "full" for _, entries in groups for v, _ in entries):
+        groups.insert(1 if groups and groups[0][0] is None else 0, (None, [("full", "full model (default)")]))
+    laid_out = {v for _, entries in groups for v, _ in entries}
+    for title, entries in groups:
+        if title is not None:
+            lines.append(f"| *{title}* | {' | '.join(empty)} |")
+        for v, label in entries:
+            name = f"{'&nbsp;&nbsp;' if title else ''}{label} (`{v}`)"
+            lines.append(f"| {name} | {' | '.join(cell(v, t, h) for t, h in columns)} | {delta(v)} |")
+    for v in present:  # variants outside the paper's layout
+        if v not in laid_out:
+            lines.append(f"| `{v}` | {' | '.join(cell(v, t, h) for t, h in columns)} | {delta(v)} |")
+    table = "\n".join(lines)
+    return f"{budget}\n\n{table}\n" if budget else table + "\n"
+
+
+def write_csv(path, rows: list[dict]) -> None:
+    """Rows (dicts; the union of their keys, first-seen order) to ``path`` atomically."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)
+
+
+BEGIN, END = "<!-- ablation:begin -->", "<!-- ablation:end -->"
+
+
+def replace_block(text: str, block: str, begin: str = BEGIN, end: str = END) -> str:
+    """``text`` with everything between the ``begin`` and ``end`` markers replaced by ``block``
+    (the markers stay; the rest of the text is untouched). Raises ValueError unless each marker
+    occurs exactly once, ``begin`` first."""
+    if text.count(begin) != 1 or text.count(end) != 1:
+        raise ValueError(f"expected exactly one {begin!r} and one {end!r} marker")
+    head, rest = text.split(begin)
+    if end not in rest:
+        raise ValueError(f"{end!r} comes before {begin!r}")
+    _, tail = rest.split(end)
+    return f"{head}{begin}\n{block.strip()}\n{end}{tail}"

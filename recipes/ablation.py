@@ -1,0 +1,311 @@
+"""The ablation grid of the paper's Table "Ablation study" (tab:ablation), resumable, with its tables.
+
+    bash scripts/gm python recipes/ablation.py --budget smoke --variants full,no_memory \
+        --tasks GM-HiddenBin-v1 --horizons 2 --seeds 0 --no-collect --demos 16 --demo-subtasks 2,3
+    bash scripts/gm python recipes/ablation.py --budget cpu --write-results      # the whole grid (days on 2 cores)
+    bash scripts/gm python recipes/ablation.py --budget cpu --dry-run            # the cells and their state
+
+One *cell* = one ``recipes/bc_curriculum.py`` run (called in-process through its ``main(argv)``):
+a variant's arguments (``gm_rl.ablation.VARIANTS``: mostly ``--set`` config overrides) x a task x a
+training seed, on the budget's arguments plus any extra bc_curriculum arguments given here (they are
+passed through: ``--no-collect``, ``--demos``, ``--set ...``, ...).
+
+Horizons. Each cell trains ONCE, with bc_curriculum's sub-task curriculum, and is evaluated at every
+horizon of ``--horizons`` (``--eval-subtasks``): the paper trains one model per suite and reports it on
+Long-10, the horizon axis then measures how one model's success falls with the number of sub-tasks,
+and it costs a third of training one model per horizon. Horizons beyond the longest demonstration
+(5 sub-tasks in the ``cpu`` budget) measure extrapolation.
+
+Resumable: a cell whose ``eval.json`` has every horizon (``cell_done``) is never run again; a
+half-finished one is started again with the same arguments and resumes from bc_curriculum's
+``checkpoint.pt``. Each cell's arguments are kept in ``cell.json``; a cell already run with other
+arguments is refused (use another ``--out``). Variants whose resolved config and arguments are
+identical (``capacity_1024`` and ``full``) share one run. Before anything trains, every selected
+variant's overrides are resolved with bc_curriculum's ``recipe_config``: an override naming a config
+field that does not exist stops the grid with the variant and field named; with ``--no-collect``
+every cell's dataset must exist.
+
+Outputs, rewritten after every finished cell and at the end: ``<out>/results.csv`` (one row per
+variant x task x horizon x seed), ``<out>/summary.csv`` (mean and std over seeds), ``<out>/table.md``
+(the paper-style table; it states its budget). ``--write-results`` also replaces the block between
+``<!-- ablation:begin -->`` and ``<!-- ablation:end -->`` in docs/RESULTS.md. Cells live in
+``<out>/<budget>/<variant>__<task>__s<seed>/`` (bc_curriculum's run folder).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import shlex
+import sys
+import time
+import traceback
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from gm_rl import ablation as ab  # noqa: E402  (pure: no torch, no simulator)
+
+
+# ---- config -------------------------------------------------------------------------------
+@dataclass
+class Args:
+    variants: str = "all"  # comma list of gm_rl.ablation.VARIANTS names (table order is kept)
+    tasks: str = "GM-HiddenBin-v1,GM-PutBack-v1,GM-Sequence-v1"
+    horizons: str = "2,5,10"  # sub-task counts each cell is evaluated at (one model per cell)
+    seeds: str = "0,1,2"  # training seeds (evaluation episodes are the same seeds 10000+ for all)
+    budget: str = "cpu"  # a BUDGETS preset
+    eval_episodes: int | None = None  # per task and horizon (default: the budget's)
+    out: str = "runs/ablation"
+    demo_dir: str = "data/demos"  # bc_curriculum --demo-dir
+    write_results: bool = False  # replace the ablation block of --results-md
+    results_md: str = "docs/RESULTS.md"
+    dry_run: bool = False  # print the cells and their state, run nothing
+    bc_args: list = field(default_factory=list)  # passed through to every bc_curriculum run
+
+
+# bc_curriculum arguments of each budget (the cell's own flags come after, so they win).
+BUDGETS: dict[str, list[str]] = {
+    # exercises the whole pipeline in a few minutes per cell: its numbers mean nothing
+    "smoke": ["--demos", "16", "--demo-subtasks", "2,3", "--pretrain-iterations", "2", "--pretrain-batch", "8",
+              "--iterations", "2", "--batch-episodes", "2", "--ckpt-every", "1", "--eval-episodes", "1", "--no-wandb"],
+    # the CPU budget: demonstrations up to 5 sub-tasks (the datasets data/demos/<task>_three_view_64_k2-3-3-4-5),
+    # 1,000 single-step + 40 sequence iterations; about 1 h per cell on one shared core, most of it the
+    # evaluation (10 episodes at each of 2, 5 and 10 sub-tasks, up to 40 steps per sub-task)
+    "cpu": ["--demos", "50", "--demo-subtasks", "2,3,3,4,5", "--pretrain-iterations", "1000", "--iterations", "40",
+            "--eval-episodes", "10"],
+}
+CELL_FLAGS = ("--run-name", "--env-ids", "--seed", "--eval-subtasks", "--out")  # set per cell by this recipe
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                allow_abbrev=False, epilog="Other arguments are passed to recipes/bc_curriculum.py.")
+    d = Args()
+    p.add_argument("--variants", default=d.variants, help=f"comma list of {', '.join(ab.VARIANTS)} (default: all)")
+    p.add_argument("--tasks", default=d.tasks)
+    p.add_argument("--horizons", default=d.horizons)
+    p.add_argument("--seeds", default=d.seeds)
+    p.add_argument("--budget", default=d.budget, choices=sorted(BUDGETS))
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--out", default=d.out)
+    p.add_argument("--demo-dir", default=d.demo_dir)
+    p.add_argument("--write-results", action=argparse.BooleanOptionalAction, default=d.write_results)
+    p.add_argument("--results-md", default=d.results_md)
+    p.add_argument("--dry-run", action="store_true")
+    known, extra = p.parse_known_args(argv)
+    for flag in CELL_FLAGS:
+        if any(a == flag or a.startswith(flag + "=") for a in extra):
+            p.error(f"{flag} is set per cell by this recipe; use --tasks / --seeds / --horizons / --out")
+    if known.eval_episodes is not None and known.eval_episodes < 1:
+        p.error("--eval-episodes must be >= 1 (a cell is finished when it has a success rate per horizon)")
+    return Args(**vars(known), bc_args=extra)
+
+
+def load_bc():
+    """recipes/bc_curriculum.py as a module (once per process)."""
+    if "bc_curriculum" in sys.modules:
+        return sys.modules["bc_curriculum"]
+    spec = importlib.util.spec_from_file_location("bc_curriculum", Path(__file__).with_name("bc_curriculum.py"))
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+def bc_train_cell(argv: list[str]):
+    """The default cell runner: one bc_curriculum run, in this process."""
+    return load_bc().main(argv)
+
+
+# ---- the grid -----------------------------------------------------------------------------
+def cell_argv(args: Args, variant: str, task: str, seed: int, run_name: str, horizons) -> list[str]:
+    """bc_curriculum arguments of a cell: budget, pass-through, variant, then the cell's own flags."""
+    argv = [*BUDGETS[args.budget], *args.bc_args, *ab.VARIANTS[variant], "--demo-dir", args.demo_dir]
+    if args.eval_episodes is not None:
+        argv += ["--eval-episodes", str(args.eval_episodes)]
+    return argv + ["--run-name", run_name, "--env-ids", task, "--seed", str(seed),
+                   "--eval-subtasks", ",".join(str(h) for h in horizons), "--out", str(Path(args.out) / args.budget)]
+
+
+def plan(args: Args, bc=None) -> list[dict]:
+    """The grid's cells with their run folder and bc_curriculum arguments, checked before anything
+    runs: every variant's overrides resolve (``recipe_config``), datasets exist under --no-collect,
+    and no existing cell was run with other arguments. Raises SystemExit naming what is wrong."""
+    bc = bc or load_bc()
+    from gm_rl import config as config_module
+    from gm_rl.config import as_dict
+
+    check_choices = getattr(config_module, "check_variants", None)  # the switches' allowed values
+
+    variants = ab.select_variants(args.variants)
+    tasks, seeds = ab.parse_list(args.tasks), ab.parse_list(args.seeds, int)
+    horizons = ab.parse_list(args.horizons, int)
+    if not (variants and tasks and seeds and horizons):
+        raise SystemExit("ablation: --variants, --tasks, --seeds and --horizons must each name at least one")
+    grid = ab.cells(variants, tasks, horizons, seeds)
+
+    errors, shared, canonical = [], {}, {}
+    for v in variants:  # 1. every override resolves; identical variants share a run
+        try:
+            parsed = bc.parse_args(cell_argv(args, v, tasks[0], seeds[0], "probe", horizons))
+            cfg = bc.recipe_config(parsed)
+            if check_choices is not None:
+                check_choices(cfg)
+        except KeyError as err:
+            errors.append(f"variant {v!r} ({' '.join(ab.VARIANTS[v]) or 'no overrides'}): {err.args[0] if err.args else err}"
+                          " (the field does not exist in gm_rl/config.py yet)")
+            continue
+        except (ValueError, SystemExit) as err:
+            errors.append(f"variant {v!r} ({' '.join(ab.VARIANTS[v])}): bad bc_curriculum arguments or value: {err}")
+            continue
+        key = {k: val for k, val in asdict(parsed).items() if k not in ("run_name", "overrides")}
+        fingerprint = json.dumps([key, as_dict(cfg)], sort_keys=True, default=str)
+        shared[v] = canonical.setdefault(fingerprint, v)
+    if errors:
+        raise SystemExit("ablation: stopped before any training; these variants do not resolve:\n  "
+                         + "\n  ".join(errors))
+
+    for c in grid:  # 2. run folders and arguments
+        c["run_variant"] = shared[c["variant"]]
+        c["run_name"] = ab.cell_run_name(c["run_variant"], c["task"], c["seed"])
+        c["run_dir"] = str(Path(args.out) / args.budget / c["run_name"])
+        c["argv"] = cell_argv(args, c["run_variant"], c["task"], c["seed"], c["run_name"], c["horizons"])
+        parsed = bc.parse_args(c["argv"])
+        if not parsed.collect:  # 3. datasets
+            root = bc.dataset_root(parsed, c["task"])
+            if not (root / "dataset.json").exists():
+                errors.append(f"variant {c['variant']!r}, {c['task']}: --no-collect but no dataset at {root}")
+        info = Path(c["run_dir"]) / "cell.json"  # 4. same arguments as before
+        if info.exists():
+            before = json.loads(info.read_text()).get("argv")
+            if before != c["argv"]:
+                errors.append(f"{c['run_dir']} was run with other arguments:\n    before: {shlex.join(before or [])}"
+                              f"\n    now:    {shlex.join(c['argv'])}\n    (use another --out, or delete the folder)")
+    if errors:
+        raise SystemExit("ablation: stopped before any training:\n  " + "\n  ".join(dict.fromkeys(errors)))
+    return grid
+
+
+def budget_line(args: Args, grid: list[dict], bc=None) -> str:
+    """What the table's numbers were trained and evaluated with (from the resolved arguments)."""
+    bc = bc or load_bc()
+    a = bc.parse_args(grid[0]["argv"])
+    done = sum(ab.cell_done(c["run_dir"], c["keys"]) for c in grid)
+    runs = {c["run_dir"] for c in grid}
+    wall = 0.0
+    for r in runs:
+        info = Path(r) / "cell.json"
+        if info.exists():
+            wall += sum(s.get("wall_s") or 0.0 for s in json.loads(info.read_text()).get("sessions", []))
+    warning = " — **a smoke budget: these numbers mean nothing, it only exercises the pipeline**" \
+        if args.budget == "smoke" else ""
+    extra = f"; extra bc_curriculum arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
+    seeds = sorted({c["seed"] for c in grid})
+    return (f"Budget `{args.budget}`{warning}: preset `{a.preset}`, {a.image_size}x{a.image_size} images, "
+            f"{a.demos} demonstrations per task (sub-tasks {a.demo_subtasks}), {a.pretrain_iterations} single-step "
+            f"iterations (batch {a.pretrain_batch}) then {a.iterations} sequence iterations (batch {a.batch_episodes} "
+            f"episodes, curriculum `{a.curriculum}`); one model per variant x task x seed, evaluated at every horizon "
+            f"k on {a.eval_episodes} episode(s) per task and k (seeds {a.eval_seed}+, at most {a.steps_per_subtask} "
+            f"steps per sub-task); mean ± std (population) over training seeds {seeds}; success in %; "
+            f"Δ = mean difference to `no_memory` in points{extra}. Cells finished: {done}/{len(grid)} "
+            f"({len(runs)} runs, {wall / 60:.1f} min of cell wall time).")
+
+
+def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None = None, bc=None) -> str:
+    """results.csv, summary.csv and table.md under --out (and the RESULTS.md block with
+    --write-results) from every finished horizon of the grid; returns the table."""
+    results = []
+    for c in grid:
+        for r in ab.cell_results(c, c["run_dir"]):
+            results.append({**r, "run_dir": c["run_dir"]})
+    out = Path(args.out)
+    rows = ab.summarise(results)
+    columns = [(t, h) for t in dict.fromkeys(c["task"] for c in grid) for h in grid[0]["horizons"]]
+    table = ab.markdown_table(rows, columns=columns, budget=budget_line(args, grid, bc),
+                              failed=sorted({(c["variant"], c["task"]) for c in failed}),
+                              variants=list(dict.fromkeys(c["variant"] for c in grid)))
+    if results:
+        ab.write_csv(out / "results.csv", results)
+        ab.write_csv(out / "summary.csv", rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(table)
+    if args.write_results:
+        md = Path(args.results_md)
+        stamp = time.strftime("%Y-%m-%d %H:%M")
+        block = f"{table}\n_Written {stamp} by `{command or 'bash scripts/gm python recipes/ablation.py'}`._"
+        md.write_text(ab.replace_block(md.read_text(), block))
+    return table
+
+
+def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None = None, progress: bool = True):
+    """Run every unfinished cell (``train_cell(argv)``; a test may inject its own), writing the
+    outputs after each; returns (summary rows, failed cells). Exceptions of one cell are printed and
+    the grid goes on; KeyboardInterrupt (a kill) stops it after writing the outputs."""
+    from tqdm import tqdm
+
+    bc = bc or load_bc()
+    grid = plan(args, bc)
+    units = {}
+    for c in grid:  # one run per folder (variants sharing a run: the first in table order runs it)
+        units.setdefault(c["run_dir"], c)
+    units = list(units.values())
+    if args.dry_run:
+        for c in units:
+            state = "done" if ab.cell_done(c["run_dir"], c["keys"]) else \
+                "resumes" if (Path(c["run_dir"]) / "checkpoint.pt").exists() else "todo"
+            also = [g["variant"] for g in grid if g["run_dir"] == c["run_dir"] and g["variant"] != c["run_variant"]]
+            print(f"{state:8s} {c['run_dir']}" + (f" (also {', '.join(also)})" if also else ""))
+            print(f"         bc_curriculum.py {shlex.join(c['argv'])}")
+        return [], []
+    failed = []
+    bar = tqdm(units, desc="ablation", unit="cell", disable=not progress)
+    try:
+        for c in bar:
+            bar.set_postfix_str(c["run_name"])
+            if ab.cell_done(c["run_dir"], c["keys"]):
+                continue
+            run_dir = Path(c["run_dir"])
+            run_dir.mkdir(parents=True, exist_ok=True)
+            info_path = run_dir / "cell.json"
+            info = json.loads(info_path.read_text()) if info_path.exists() else {"argv": c["argv"], "sessions": []}
+            session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_s": None, "status": "running"}
+            info["sessions"].append(session)
+            info_path.write_text(json.dumps(info, indent=1))
+            t0 = time.time()
+            try:
+                train_cell(list(c["argv"]))
+                session["status"] = "done" if ab.cell_done(run_dir, c["keys"]) else "incomplete"
+            except Exception:  # one broken cell does not stop the grid
+                traceback.print_exc()
+                session["status"] = "failed"
+            finally:  # a kill (KeyboardInterrupt) leaves "interrupted"; the next start resumes the cell
+                session["status"] = "interrupted" if session["status"] == "running" else session["status"]
+                session["wall_s"] = round(time.time() - t0, 1)
+                info_path.write_text(json.dumps(info, indent=1))
+            if session["status"] != "done":
+                failed += [g for g in grid if g["run_dir"] == c["run_dir"]]
+            write_outputs(args, grid, failed, command, bc)
+    finally:
+        bar.close()
+        table = write_outputs(args, grid, failed, command, bc)
+    print(table)
+    return ab.summarise([r for c in grid for r in ab.cell_results(c, c["run_dir"])]), failed
+
+
+def main(argv=None, train_cell=bc_train_cell):
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_args(argv)
+    command = "bash scripts/gm python recipes/ablation.py " + shlex.join(argv)
+    rows, failed = run_grid(args, train_cell, command=command)
+    if failed:
+        names = sorted({c["run_name"] for c in failed})
+        raise SystemExit(f"ablation: {len(names)} run(s) failed or did not finish: {', '.join(names)}")
+    return rows
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,280 @@
+"""The ablation grid (gm_rl.ablation, recipes/ablation.py): pure functions on synthetic results,
+the grid's resumability with an injected fake cell runner, and one real end-to-end smoke grid."""
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from gm_rl import ablation as ab
+
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "ablation.py"
+HB = "GM-HiddenBin-v1"
+
+
+def load_recipe():
+    spec = importlib.util.spec_from_file_location("ablation_recipe", RECIPE)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(module)
+    return module
+
+
+# ---- pure functions ---------------------------------------------------------------------------
+def test_variants_names_order_and_overrides():
+    names = list(ab.VARIANTS)
+    assert names[:10] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
+                          "soft_existence", "full", "decoupled", "two_view"]
+    assert names[10:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
+    assert ab.VARIANTS["full"] == []
+    assert ab.VARIANTS["two_view"] == ["--cameras", "two_view"]
+    assert ab.VARIANTS["capacity_512"] == ["--set", "memory.capacity=512"]
+    for args in ab.VARIANTS.values():  # "--set" always followed by section.field=value
+        for flag, value in zip(args[::2], args[1::2]):
+            assert flag.startswith("--") and (flag != "--set" or ("=" in value and "." in value.split("=")[0]))
+    assert ab.select_variants("full,no_memory") == ["no_memory", "full"]  # table order
+    assert ab.select_variants("all") == names
+    with pytest.raises(KeyError, match="nope"):
+        ab.select_variants("full,nope")
+
+
+def test_cells_one_per_variant_task_seed_with_every_horizon():
+    grid = ab.cells(["no_memory", "full"], [HB, "GM-PutBack-v1"], [10, 2, 5], [0, 1])
+    assert len(grid) == 2 * 2 * 2
+    c = grid[0]
+    assert (c["variant"], c["task"], c["seed"], c["horizons"]) == ("no_memory", HB, 0, (2, 5, 10))
+    assert c["run_name"] == ab.cell_run_name("no_memory", HB, 0) == "no_memory__GM-HiddenBin-v1__s0"
+    assert c["keys"] == [f"{HB}/2", f"{HB}/5", f"{HB}/10"]
+    assert len({g["run_name"] for g in grid}) == len(grid)
+    with pytest.raises(ValueError):
+        ab.cells(["full"], [HB], [], [0])
+
+
+def test_cell_done(tmp_path):
+    keys = [f"{HB}/2", f"{HB}/5"]
+    assert not ab.cell_done(tmp_path, keys)  # no eval.json
+    (tmp_path / "eval.json").write_text("{ half written")
+    assert not ab.cell_done(tmp_path, keys)
+    (tmp_path / "eval.json").write_text(json.dumps({f"{HB}/2": {"success_rate": 0.5, "episodes": []}}))
+    assert not ab.cell_done(tmp_path, keys)  # a horizon missing
+    assert ab.cell_done(tmp_path, keys[:1])
+    (tmp_path / "eval.json").write_text(json.dumps({k: {"success_rate": 0.0} for k in keys}))
+    assert ab.cell_done(tmp_path, keys)
+
+
+def _rows():
+    out = []
+    for variant, base in (("no_memory", 0.2), ("full", 0.6), ("fixed_eta", 0.4)):
+        for seed, jitter in enumerate((-0.1, 0.0, 0.1)):
+            for h, drop in ((2, 0.0), (5, 0.2)):
+                out.append(dict(variant=variant, task=HB, horizon=h, seed=seed, success=base + jitter - drop, episodes=10))
+    return out
+
+
+def test_summarise_mean_std_over_seeds():
+    rows = ab.summarise(_rows())
+    assert len(rows) == 3 * 2
+    full2 = next(r for r in rows if r["variant"] == "full" and r["horizon"] == 2)
+    assert full2["mean"] == pytest.approx(0.6)
+    assert full2["std"] == pytest.approx((2 * 0.1 ** 2 / 3) ** 0.5)  # population std of -0.1, 0, 0.1
+    assert (full2["seeds"], full2["episodes"]) == (3, 30)
+
+
+def test_markdown_table_paper_format():
+    rows = ab.summarise(_rows())
+    table = ab.markdown_table(rows, budget="Budget `cpu`: ...")
+    lines = table.splitlines()
+    assert lines[0] == "Budget `cpu`: ..."
+    assert lines[2] == "| configuration | HiddenBin k=2 | HiddenBin k=5 | Δ |"
+    body = "\n".join(lines[4:])
+    nomem = next(l for l in lines if l.startswith("| no memory"))
+    assert "20.0 ± 8.2" in nomem and nomem.endswith("| – |")
+    fixed = next(l for l in lines if "`fixed_eta`" in l)
+    assert "fixed η = 0.3" in fixed and "40.0 ± 8.2" in fixed and "20.0 ± 8.2" in fixed and fixed.endswith("| +20.0 |")
+    # table order: no memory, then the passive -> active group ending with the full model
+    order = [v for v in ("no_memory", "fixed_eta", "full") if f"`{v}`" in body]
+    assert order == ["no_memory", "fixed_eta", "full"]
+    assert body.index("*Passive → active memory*") < body.index("`fixed_eta`")
+    assert "Memory capacity" not in body  # groups without results are left out
+    full = [l for l in lines if "`full`" in l]
+    assert len(full) == 1 and full[0].endswith("| +40.0 |")
+
+    one_seed = ab.summarise([r for r in _rows() if r["seed"] == 0])
+    t = ab.markdown_table(one_seed, columns=[(HB, 2), (HB, 10)], variants=["no_memory", "full", "capacity_256"],
+                          failed=[("capacity_256", HB)])
+    assert "10.0 (1 seed)" in t and "| – |" in t
+    cap = next(l for l in t.splitlines() if "`capacity_256`" in l)
+    assert cap.count("failed") == 2
+    only_full = ab.markdown_table([r for r in rows if r["variant"] == "full"])
+    assert "`full`" in only_full  # the reference row alone still shows
+
+
+def test_write_csv_and_results_block(tmp_path):
+    ab.write_csv(tmp_path / "r.csv", [dict(a=1, b=2), dict(a=3, c=4)])
+    assert (tmp_path / "r.csv").read_text().splitlines() == ["a,b,c", "1,2,", "3,,4"]
+    text = "# Results\n\nbefore\n\n## Ablations (issue 6)\n\ncmd\n\n<!-- ablation:begin -->\nold\n<!-- ablation:end -->\nafter\n"
+    new = ab.replace_block(text, "| t |\n")
+    assert new == text.replace("old", "| t |")
+    assert ab.replace_block(new, "again") == text.replace("old", "again")
+    with pytest.raises(ValueError):
+        ab.replace_block("no markers", "x")
+    with pytest.raises(ValueError):
+        ab.replace_block(f"{ab.END} {ab.BEGIN}", "x")
+
+
+# ---- the grid with a fake cell runner -------------------------------------------------------
+class FakeTrainer:
+    """Stands in for bc_curriculum.main: writes checkpoint.pt, then eval.json; can be 'killed'."""
+
+    def __init__(self, bc, kill_at=None):
+        self.bc, self.kill_at, self.calls, self.resumed = bc, kill_at, [], []
+
+    def __call__(self, argv):
+        a = self.bc.parse_args(argv)
+        run = Path(a.out) / a.run_name
+        run.mkdir(parents=True, exist_ok=True)
+        self.calls.append(a.run_name)
+        if (run / "checkpoint.pt").exists():
+            self.resumed.append(a.run_name)
+        (run / "checkpoint.pt").write_text("ckpt")
+        if len(self.calls) == self.kill_at:
+            raise KeyboardInterrupt  # killed mid-cell, after its checkpoint
+        results = {f"{a.env_ids}/{k}": {"success_rate": (a.seed + k) % 3 / 2, "episodes": [{}] * a.eval_episodes}
+                   for k in map(int, a.eval_subtasks.split(","))}
+        (run / "eval.json").write_text(json.dumps(results))
+        return results
+
+
+def _argv(tmp_path, *extra):
+    return ["--budget", "smoke", "--variants", "no_memory,fixed_eta,full", "--tasks", HB, "--horizons", "2,5",
+            "--seeds", "0,1", "--out", str(tmp_path / "abl"), "--demo-dir", str(tmp_path / "demos"), *extra]
+
+
+def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
+    recipe = load_recipe()
+    bc = recipe.load_bc()
+    fake = FakeTrainer(bc, kill_at=3)
+    with pytest.raises(KeyboardInterrupt):
+        recipe.main(_argv(tmp_path), train_cell=fake)
+    first = list(fake.calls)
+    assert len(first) == 3
+    out = tmp_path / "abl"
+    assert (out / "table.md").exists() and len((out / "results.csv").read_text().splitlines()) == 1 + 2 * 2
+
+    fake2 = FakeTrainer(bc)
+    rows = recipe.main(_argv(tmp_path), train_cell=fake2)
+    assert fake2.calls[0] == first[2] and fake2.resumed == [first[2]]  # the killed cell resumes
+    assert not set(fake2.calls) & set(first[:2])  # finished cells are not recomputed
+    assert len(fake2.calls) == 3 * 2 - 2
+    assert len(rows) == 3 * 2  # variant x horizon
+    info = json.loads((out / "smoke" / first[2] / "cell.json").read_text())
+    assert [s["status"] for s in info["sessions"]] == ["interrupted", "done"]
+
+    fake3 = FakeTrainer(bc)
+    recipe.main(_argv(tmp_path), train_cell=fake3)
+    assert fake3.calls == []  # everything done
+    table = (out / "table.md").read_text()
+    assert table.startswith("Budget `smoke`") and "mean nothing" in table and "Cells finished: 6/6" in table
+    assert "HiddenBin k=5" in table and "`fixed_eta`" in table
+    csv_lines = (out / "results.csv").read_text().splitlines()
+    assert csv_lines[0].startswith("variant,task,horizon,seed,success") and len(csv_lines) == 1 + 3 * 2 * 2
+
+
+def test_more_horizons_later_reruns_the_cells(tmp_path):
+    recipe = load_recipe()
+    bc = recipe.load_bc()
+    recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full"), train_cell=FakeTrainer(bc))
+    # the cell arguments include the horizons, so a new horizon set is a different cell: refused
+    with pytest.raises(SystemExit, match="other arguments"):
+        recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full", "--horizons", "2,5,10"),
+                    train_cell=FakeTrainer(bc))
+
+
+def test_variants_with_the_same_config_share_one_run(tmp_path):
+    recipe = load_recipe()
+    bc = recipe.load_bc()
+    fake = FakeTrainer(bc)
+    recipe.main(_argv(tmp_path, "--variants", "full,capacity_1024,capacity_512", "--seeds", "0"), train_cell=fake)
+    assert sorted(fake.calls) == sorted([ab.cell_run_name("full", HB, 0), ab.cell_run_name("capacity_512", HB, 0)])
+    table = (tmp_path / "abl" / "table.md").read_text()
+    cap = next(l for l in table.splitlines() if "`capacity_1024`" in l)
+    full = next(l for l in table.splitlines() if "`full`" in l)
+    assert cap.split("|")[2:4] == full.split("|")[2:4]
+
+
+def test_unknown_override_stops_before_training(tmp_path, monkeypatch):
+    recipe = load_recipe()
+    monkeypatch.setitem(ab.VARIANTS, "bogus", ["--set", "memory.no_such_field=1"])
+    fake = FakeTrainer(recipe.load_bc())
+    with pytest.raises(SystemExit, match=r"(?s)variant 'bogus'.*memory\.no_such_field"):
+        recipe.main(_argv(tmp_path, "--variants", "full,bogus"), train_cell=fake)
+    assert fake.calls == []
+    monkeypatch.setitem(ab.VARIANTS, "bogus", ["--set", "memory.eta_mode=typo"])
+    with pytest.raises(SystemExit, match=r"(?s)variant 'bogus'.*eta_mode"):
+        recipe.main(_argv(tmp_path, "--variants", "bogus"), train_cell=fake)
+    with pytest.raises(SystemExit, match="no dataset"):  # --no-collect needs the demonstrations
+        recipe.main(_argv(tmp_path, "--no-collect"), train_cell=fake)
+    assert fake.calls == []
+    with pytest.raises(SystemExit):
+        recipe.parse_args(["--seed", "3"])  # set per cell
+
+
+def test_failed_cell_does_not_stop_the_grid(tmp_path):
+    recipe = load_recipe()
+    bc = recipe.load_bc()
+    fake = FakeTrainer(bc)
+
+    def flaky(argv):
+        if "no_memory" in bc.parse_args(argv).run_name:
+            raise RuntimeError("boom")
+        return fake(argv)
+
+    with pytest.raises(SystemExit, match="failed"):
+        recipe.main(_argv(tmp_path, "--seeds", "0"), train_cell=flaky)
+    assert len(fake.calls) == 2
+    row = next(l for l in (tmp_path / "abl" / "table.md").read_text().splitlines() if l.startswith("| no memory"))
+    assert "failed" in row
+
+
+def test_write_results_replaces_only_the_block(tmp_path):
+    recipe = load_recipe()
+    md = tmp_path / "RESULTS.md"
+    md.write_text(f"# R\n\nkeep\n\n## Ablations (issue 6)\n\n{ab.BEGIN}\nNot run yet.\n{ab.END}\n")
+    recipe.main(_argv(tmp_path, "--seeds", "0", "--write-results", "--results-md", str(md)),
+                train_cell=FakeTrainer(recipe.load_bc()))
+    text = md.read_text()
+    assert text.startswith("# R\n\nkeep\n\n## Ablations (issue 6)\n\n" + ab.BEGIN)
+    assert "Not run yet" not in text and "Budget `smoke`" in text and "recipes/ablation.py" in text
+    assert text.endswith(ab.END + "\n")
+
+
+# ---- the real thing -------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.sim
+def test_smoke_grid_end_to_end(tmp_path):
+    """full and no_memory on GM-HiddenBin-v1, horizon 2, seed 0: 2 collected demonstrations, the smoke
+    budget, one evaluation episode (as tests/test_bc_recipe.py); a second call runs nothing."""
+    recipe = load_recipe()
+    argv = ["--budget", "smoke", "--variants", "full,no_memory", "--tasks", HB, "--horizons", "2", "--seeds", "0",
+            "--out", str(tmp_path / "abl"), "--demo-dir", str(tmp_path / "demos"),
+            "--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--image-size", "32", "--cameras", "two_view",
+            "--pretrain-iterations", "1", "--pretrain-batch", "4", "--iterations", "1", "--steps-per-subtask", "4",
+            "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
+    calls = []
+
+    def train(cell_argv):
+        calls.append(cell_argv)
+        return recipe.bc_train_cell(cell_argv)
+
+    rows = recipe.main(argv, train_cell=train)
+    assert len(calls) == 2 and {(r["variant"], r["horizon"], r["seeds"]) for r in rows} == {("full", 2, 1), ("no_memory", 2, 1)}
+    for v in ("full", "no_memory"):
+        run = tmp_path / "abl" / "smoke" / ab.cell_run_name(v, HB, 0)
+        assert ab.cell_done(run, [f"{HB}/2"]) and (run / "checkpoint.pt").exists()
+    assert json.loads((tmp_path / "abl" / "smoke" / ab.cell_run_name("no_memory", HB, 0) / "config.json").read_text()
+                      )["config"]["policy"]["memory"] is False
+    table = (tmp_path / "abl" / "table.md").read_text()
+    assert "Budget `smoke`" in table and "`no_memory`" in table and "`full`" in table
+    recipe.main(argv, train_cell=train)
+    assert len(calls) == 2  # finished: nothing recomputed
