@@ -2,7 +2,9 @@
 memory threaded through time (DESIGN section 1, paper section "End-to-End Training").
 
 Each step t runs ReadQueries -> GaussianMemory (UMA read + write) -> VisualTokenizer ->
-ProprioEncoder -> Backbone -> heads on the cached frozen-encoder outputs of step t and the memory
+ProprioEncoder -> Backbone -> heads (in the policy's order: the 2D token memory variant,
+``policy.memory_type="token2d"``, runs the VisualTokenizer before its TokenMemory) on the cached
+frozen-encoder outputs of step t and the memory
 that step t-1 wrote, so the action loss reaches the write gates (L_action -> Z_mem -> UMA ->
 A_match, eta, e). Back-propagation is truncated every ``tbptt`` steps (one optimiser step per
 window; the memory is detached between windows). Writes land every ``write_every`` steps and at
@@ -28,7 +30,6 @@ from tqdm import tqdm
 
 from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
 from gm_rl.memory.ops import where_batch
-from gm_rl.memory.state import empty_memory
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.backbone import Backbone
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
@@ -37,6 +38,7 @@ from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
 from gm_rl.modules.text_encoder import TextEncoder
+from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
 from gm_rl.policy import find_module
 
@@ -53,12 +55,16 @@ def action_chunks(actions: torch.Tensor, horizon: int):
 
 
 @torch.no_grad()
-def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder, text: TextEncoder, horizon: int, chunk: int = 32):
+def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text: TextEncoder, horizon: int,
+                  chunk: int = 32):
     """What training reads of one decoded demo episode [T]: frozen-encoder outputs, labels, text
-    embeddings, action chunks, and the body-motion masks of the memory losses."""
+    embeddings, action chunks, and the body-motion masks of the memory losses. ``encoder=None`` (a
+    policy without Gaussians, ``policy.memory_type="token2d"``): observations only, no encoder outputs."""
     labeler = GaussianLabeler()
     parts = []
-    for start in range(0, episode.shape[0], chunk):
+    if encoder is None:
+        parts.append(episode.select(*OBS_KEEP, ("privileged", "object_pose"), strict=True).clone())
+    for start in range(0, episode.shape[0] if encoder is not None else 0, chunk):
         td = episode[start:start + chunk].select(*OBS_KEEP, ("obs", "segmentation"), ("privileged", "segmentation"),
                                                   ("privileged", "object_pose"), strict=True).clone()
         labeler(encoder(td))
@@ -114,7 +120,7 @@ class SequenceBC:
         self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
         self.device = next(policy.parameters()).device  # batches move here; the cache stays on the CPU
         self.read = find_module(policy, ReadQueries)
-        self.memory = find_module(policy, GaussianMemory)
+        self.memory = _find_memory(policy)  # GaussianMemory, or TokenMemory (policy.memory_type="token2d")
         self.visual = find_module(policy, VisualTokenizer)
         self.proprio = find_module(policy, ProprioEncoder)
         self.backbone = find_module(policy, Backbone)
@@ -122,9 +128,15 @@ class SequenceBC:
         self.completion = find_module(policy, CompletionHead)
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
+    def _in_policy_order(self, *modules):
+        """``modules`` (None skipped) sorted by their position in the policy."""
+        position = {id(m): i for i, m in enumerate(self.policy.module)}
+        return sorted((m for m in modules if m is not None), key=lambda m: position[id(m)])
+
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
         td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
-        for module in (self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion):
+        for module in self._in_policy_order(
+                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion):
             td = module(td)
         return td
 
@@ -139,6 +151,12 @@ class SequenceBC:
             new_memory = where_batch(write & mask, written, old_memory)
         else:
             new_memory = old_memory
+        if p.memory_type == "token2d":
+            # L_update and L_temporal supervise Gaussian positions against the labels that follow each
+            # Gaussian (("memory","label", ...)); a 2D token bank has neither positions nor labels
+            zero = torch.zeros((), device=self.device)
+            parts["update"] = parts["temporal"] = (zero, zero)
+            return self._reduce(parts), new_memory
         pose = td.get(("privileged", "object_pose"))
         parts["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight, parts=True)
         parts["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before), parts=True)
@@ -216,7 +234,7 @@ class SequenceBC:
         batch = self._prepare(batch)
         b = batch.shape[0]
         td = batch.clone(False)
-        td.set("memory", empty_memory(self.cfg.memory.spec(), b, device=self.device))
+        td.set("memory", self.memory.initial_state(b, device=self.device))
         td.set("write_memory", torch.zeros(b, 1, dtype=torch.bool, device=self.device))  # nothing reads a write
         td = self.forward_step(td)
         zero = torch.zeros((), device=self.device)
@@ -233,7 +251,7 @@ class SequenceBC:
         """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
         batch = self._prepare(batch)
         b, horizon = batch.shape
-        memory = empty_memory(self.cfg.memory.spec(), b, device=self.device)
+        memory = self.memory.initial_state(b, device=self.device)
         totals, windows = torch.zeros(len(LOSS_TERMS), device=self.device), 0
         for start in range(0, horizon, self.tbptt):
             memory = memory.detach()
@@ -257,6 +275,22 @@ class SequenceBC:
         return out
 
 
+def _find_memory(policy):
+    """The policy's memory module: its GaussianMemory or its TokenMemory."""
+    for module in policy.module:
+        if isinstance(module, (GaussianMemory, TokenMemory)):
+            return module
+    raise KeyError("no GaussianMemory or TokenMemory in the policy")
+
+
+def _find_encoder(policy):
+    """The policy's GaussianEncoder, or None (the token2d variant has none)."""
+    try:
+        return find_module(policy, GaussianEncoder)
+    except KeyError:
+        return None
+
+
 def sample_steps(episodes: list, pool: list, batch_size: int, generator: torch.Generator) -> TensorDictBase:
     """``batch_size`` single steps [B] drawn uniformly over the steps of cached episodes ``pool``
     (indices into ``episodes``), with ``step_count`` [B,1] = each step's index in its episode."""
@@ -278,7 +312,7 @@ def fit_normalizers(policy, episodes: list) -> None:
 
 def cache_dataset(dataset, policy, indices=None, progress: bool = True) -> list:
     """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i]."""
-    encoder = find_module(policy, GaussianEncoder)
+    encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
     indices = range(len(dataset)) if indices is None else indices
     out = []

@@ -2,6 +2,22 @@
 
 Paper sizes (section "Implementation"): M = 8192 live Gaussians, N_o ~ 20 object tokens, K = 64
 readout queries, L = 6 UMA layers, d = 768, memory cap 32768, MLP_eta 2 x 256 (ReLU).
+
+The rows of the paper's ablation table (LIBERO Long-10) are config switches (the ladder is
+cumulative: each "Passive -> Active" row adds one component to the row above it):
+
+=====================================================  ==============================================
+row                                                     overrides
+=====================================================  ==============================================
+no memory                                               ``policy.memory=False``
++ 3D Gaussian memory (fixed eta = 0.3)                  ``memory.fixed_eta=0.3 memory.soft_existence=False``
++ learned eta (from the evidence w_k)                   ``memory.eta_mode=evidence memory.soft_existence=False``
++ MLP-modulated eta                                     ``memory.soft_existence=False``
++ soft existence management (full model)                (defaults)
+decoupled read/write (separate match + Q-Former)        ``uma.readout=decoupled``
+2D token memory instead of 3D Gaussians (MemoryVLA)     ``policy.memory_type=token2d`` (+ ``memory.token_consolidation=merge``)
+2 views / memory capacity                               recipe ``--cameras two_view`` / ``memory.capacity=N``
+=====================================================  ==============================================
 """
 from __future__ import annotations
 
@@ -25,12 +41,16 @@ class MemoryConfig:
     existence_threshold: float = 0.1  # theta_e: prune below
     init_existence: float = 0.9  # existence of freshly inserted Gaussians
     visibility_aware: bool = False  # decay existence only where a slot is observable (DESIGN section 5)
-    fixed_eta: float | None = None  # passive memory ablation: a constant gate instead of MLP_eta
+    fixed_eta: float | None = None  # passive memory ablation: a constant gate (overrides eta_mode)
+    eta_mode: str = "mlp"  # "mlp": sigma(MLP_eta([h~; w; PE_T])) | "evidence": sigma(a log(w + eps) + b)
+    soft_existence: bool = True  # False: no existence update (iv), no log(e) attention bias (ablation)
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
     tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
     label: bool = True  # carry ground-truth body labels for losses and metrics
+    token_bank: int = 64  # S: slots of the 2D token memory (policy.memory_type="token2d")
+    token_consolidation: str = "fifo"  # token bank when full: "fifo" (drop the oldest) | "merge" (MemoryVLA)
 
     def spec(self) -> MemorySpec:
         return MemorySpec(capacity=self.capacity, feature_dim=self.feature_dim, label=self.label)
@@ -59,6 +79,7 @@ class UMAConfig:
     eta_hidden: int = 64  # MLP_eta hidden width (2 layers, ReLU)
     text_dim: int = 384  # TextEnc output (MiniLM)
     llm_dim: int = 64  # d_LLM of Z_mem
+    readout: str = "unified"  # "unified" (UMA) | "decoupled" (separate matching + Q-Former readout, ablation)
 
 
 @dataclass
@@ -66,6 +87,7 @@ class PolicyConfig:
     """Everything after UMA: 2D tokens, proprio, backbone, action and completion heads, losses."""
 
     memory: bool = True  # False: the "w/o memory" baseline (no Z_mem; same backbone and heads)
+    memory_type: str = "gaussian"  # "gaussian" (3D Gaussian memory) | "token2d" (MemoryVLA-style 2D token bank)
     visual: str = "cnn"  # VisualTokenizer backend: "cnn" | "dinov2" | "siglip" (transformers configs/local weights)
     visual_path: str | None = None  # local folder of a DINOv2 / SigLIP vision tower
     visual_grid: int = 2  # cnn: tokens per view = grid x grid
@@ -127,6 +149,32 @@ def _paper() -> Config:
 
 
 PRESETS = {"tiny": Config, "paper": _paper}
+
+# The ablation switches with a fixed set of values (paper, Table "Ablation study"); modules check
+# their own through ``check_choice`` when they are built, ``check_variants`` checks them all at once.
+CHOICES = {
+    "memory.eta_mode": ("mlp", "evidence"),
+    "memory.token_consolidation": ("fifo", "merge"),
+    "uma.readout": ("unified", "decoupled"),
+    "policy.memory_type": ("gaussian", "token2d"),
+}
+_SECTION_CLASS = {"memory": "MemoryConfig", "uma": "UMAConfig", "policy": "PolicyConfig"}
+
+
+def check_choice(field_name: str, value) -> None:
+    """Raise ``ValueError`` naming the field (``"memory.eta_mode"`` -> ``MemoryConfig.eta_mode``) and
+    its allowed values when ``value`` is not one of ``CHOICES[field_name]``."""
+    allowed = CHOICES[field_name]
+    if value not in allowed:
+        section, name = field_name.split(".")
+        raise ValueError(f"{_SECTION_CLASS[section]}.{name} must be one of {list(allowed)}, got {value!r}")
+
+
+def check_variants(cfg: "Config") -> None:
+    """Check every switch of ``CHOICES`` in ``cfg`` (``make_policy`` calls it)."""
+    for dotted in CHOICES:
+        section, name = dotted.split(".")
+        check_choice(dotted, getattr(getattr(cfg, section), name))
 
 
 def get_config(name: str = "tiny") -> Config:

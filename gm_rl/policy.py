@@ -18,6 +18,16 @@ Order (each a TensorDictModule reading and writing named keys):
 With ``config.policy.memory = False`` the same modules run but no write lands, so the memory stays
 empty and UMA reads only the current frame's tokens (the paper's "w/o memory" row with the same
 parameters). ``torchrl.modules.utils.get_primers_from_module(policy)`` gives the env its memory primer.
+
+With ``config.policy.memory_type = "token2d"`` (the paper's 2D vs 3D ablation, a MemoryVLA-style
+token bank, ``gm_rl.modules.token_memory``) there are no Gaussians: no GaussianEncoder, no labeler,
+and the memory reads this frame's 2D tokens, so the VisualTokenizer comes before it:
+
+    TextEncoder -> ReadQueries -> VisualTokenizer -> TokenMemory -> ProprioEncoder -> Backbone
+    -> DiffusionActionHead -> CompletionHead -> MemoryCommit -> [SubtaskTracker]
+
+Its env must carry the bank: ``make_env(..., memory=config)`` with the whole ``Config``.
+The other ablation switches (``gm_rl.config`` lists them) act inside GaussianMemory.
 """
 from __future__ import annotations
 
@@ -25,7 +35,7 @@ import copy
 
 from tensordict.nn import TensorDictSequential
 
-from gm_rl.config import Config
+from gm_rl.config import Config, check_variants
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.backbone import Backbone, CausalTransformer
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
@@ -35,6 +45,7 @@ from gm_rl.modules.memory_commit import MemoryCommit
 from gm_rl.modules.proprio_encoder import ProprioEncoder
 from gm_rl.modules.subtask_tracker import SubtaskTracker
 from gm_rl.modules.text_encoder import TextEncoder
+from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
 
 PANDA_PROPRIO_DIM = 25  # qpos 9 + qvel 9 + TCP pose 7
@@ -63,21 +74,30 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     """The policy of ``config`` (see the module docstring). ``env``: read proprio width and check the
     memory keys from its specs; ``labels``: insert the ``GaussianLabeler`` (reads ``privileged``)."""
     config = copy.deepcopy(config)
+    check_variants(config)
     p, d = config.policy, config.uma.llm_dim
+    token2d = p.memory_type == "token2d"
     if env is not None:
         proprio_dim = proprio_dim_of(env)
-        if config.policy.memory and ("memory", "mean") not in env.observation_spec.keys(True, True):
-            raise KeyError("the env carries no ('memory', ...) keys: build it with make_env(..., memory=config)")
+        key = ("memory", "token") if token2d else ("memory", "mean")
+        if config.policy.memory and key not in env.observation_spec.keys(True, True):
+            raise KeyError(
+                f"the env carries no {key} key (policy.memory_type={p.memory_type!r}): build it with "
+                "make_env(..., memory=config), the whole Config"
+            )
     if p.subtask_source not in ("predicted", "env"):
         raise ValueError(f"PolicyConfig.subtask_source must be 'predicted' or 'env', got {p.subtask_source!r}")
     tau = SUBTASK if p.subtask_source == "predicted" else ("task", "subtask")
-    encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
-    memory = GaussianMemory(config, tau)
-    modules = [encoder] + ([GaussianLabeler()] if labels else []) + [
-        TextEncoder(p.text_path),
-        ReadQueries(config, tau),
-        memory,
-        VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path),
+    text, read = TextEncoder(p.text_path), ReadQueries(config, tau)
+    visual = VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path)
+    if token2d:  # the token bank stores this frame's 2D tokens: the tokenizer runs first
+        memory = TokenMemory(config)
+        front = [text, read, visual, memory]
+    else:
+        memory = GaussianMemory(config, tau)
+        encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
+        front = [encoder] + ([GaussianLabeler()] if labels else []) + [text, read, memory, visual]
+    modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True),
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,

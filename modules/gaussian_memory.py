@@ -15,6 +15,11 @@ Keys (batch dims [B]; one batch dim, as in a rollout step):
   ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
   ``("next", "memory", ...)``.
 
+Ablation switches (``gm_rl.config`` lists the rows): ``UMAConfig.readout="decoupled"`` swaps UMA for
+``DecoupledMemoryAttention`` (separate matching + Q-Former readout); ``MemoryConfig.soft_existence
+=False`` drops the log(e) attention bias and the writer's existence update; ``MemoryConfig.eta_mode``
+and ``fixed_eta`` choose the writer's gate.
+
 Bad input: a memory of another capacity or feature width than the config (e.g. an env built with
 another ``memory=`` config) and a text embedding of another width than ``UMAConfig.text_dim``
 raise ``ValueError`` naming the key. An empty memory (every slot free, e.g. all pruned) reads
@@ -30,10 +35,11 @@ from torch import nn
 from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
-from gm_rl.config import Config
+from gm_rl.config import Config, check_choice
 from gm_rl.encodings import pe_time
 from gm_rl.memory.ops import object_centroid_of_slots
-from gm_rl.memory.state import empty_slot_values, memory_keys, memory_specs
+from gm_rl.memory.state import empty_memory, empty_slot_values, memory_keys, memory_specs
+from gm_rl.modules.decoupled_memory_attention import DecoupledMemoryAttention
 from gm_rl.modules.gaussian_tokens import GaussianTokenizer, pool_objects
 from gm_rl.modules.memory_writer import MemoryWriter, visible_slots
 from gm_rl.modules.uma import UnifiedMemoryAttention
@@ -48,7 +54,17 @@ COMPLETED = ("policy", "completed")  # whether its completion head fired at the 
 def memory_primer(cfg: Config) -> TensorDictPrimer:
     """A ``TensorDictPrimer`` of the policy's recurrent state, zero at reset: an empty memory of
     ``cfg.memory`` under ``("memory", ...)`` and the sub-task tracker's ``("policy","subtask")``
-    int64 [1] and ``("policy","completed")`` bool [1]."""
+    int64 [1] and ``("policy","completed")`` bool [1].
+
+    With ``cfg.policy.memory_type="token2d"`` the memory is the 2D token bank of
+    ``gm_rl.modules.token_memory`` instead (its own ``("memory", ...)`` keys): pass the whole
+    ``Config`` to ``make_env(..., memory=cfg)`` for that variant, since a ``MemoryConfig`` alone
+    does not say which memory the policy has."""
+    check_choice("policy.memory_type", cfg.policy.memory_type)
+    if cfg.policy.memory_type == "token2d":
+        from gm_rl.modules.token_memory import token_memory_primer  # (token_memory imports this module)
+
+        return token_memory_primer(cfg)
     spec = cfg.memory.spec()
     leaves = memory_specs(spec, ())
     defaults = {}
@@ -115,8 +131,12 @@ class GaussianMemory(TensorDictModuleBase):
             raise ValueError(f"UMAConfig.num_read must be >= 1, got {cfg.uma.num_read}")
         time_dim = 2 * mem.time_bands
         self.tokenizer = GaussianTokenizer(mem, d)
-        self.uma = UnifiedMemoryAttention(
-            d, cfg.uma.heads, cfg.uma.layers, cfg.uma.ffn_mult, time_dim, cfg.uma.llm_dim, mem.match_sigma
+        check_choice("uma.readout", cfg.uma.readout)
+        # the decoupled baseline (separate matching + Q-Former readout) has UMA's interface and outputs
+        attention = UnifiedMemoryAttention if cfg.uma.readout == "unified" else DecoupledMemoryAttention
+        self.uma = attention(
+            d, cfg.uma.heads, cfg.uma.layers, cfg.uma.ffn_mult, time_dim, cfg.uma.llm_dim, mem.match_sigma,
+            existence_bias=mem.soft_existence,
         )
         self.writer = MemoryWriter(mem, d, time_dim, cfg.uma.eta_hidden)
         spec = mem.spec()
@@ -133,6 +153,10 @@ class GaussianMemory(TensorDictModuleBase):
     def make_tensordict_primer(self) -> TensorDictPrimer:
         """The env transform that makes ``("memory", ...)`` part of the env state (empty at reset)."""
         return memory_primer(self.cfg)
+
+    def initial_state(self, batch: int, device=None) -> TensorDict:
+        """An empty memory [batch] (what the primer gives at reset; sequence-mode training starts here)."""
+        return empty_memory(self.cfg.memory.spec(), batch, device=device)
 
     def memory_tokens(self, memory: TensorDictBase, t: torch.Tensor, origin: torch.Tensor | None = None):
         """Tokens [B,N,d] and PE_T^rel features [B,N,2N_T] of the memory at step ``t`` [B] (with the

@@ -6,8 +6,15 @@ From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
 (ii)  soft-aggregated observation; the position update uses the centroid-offset form of DESIGN
       section 5 (each memory object moves rigidly by the matched displacement of its centroid),
       or eq. (update) literally with ``MemoryConfig.literal_update``
-(iii) eta_k = sigma(MLP_eta([h~_k; w_k; PE_T^rel(t_m, t)]))  (or a fixed gate for the ablation)
+(iii) eta_k = sigma(MLP_eta([h~_k; w_k; PE_T^rel(t_m, t)]))  (``MemoryConfig.eta_mode="mlp"``, the
+      paper's "MLP-modulated eta"), or, for the ablation ladder, eta_k = sigma(a log(w_k + eps) + b)
+      with learnable scalars a, b (``eta_mode="evidence"``, the paper's "learned eta" row: the gate
+      sees the evidence and nothing else), or a constant (``fixed_eta``, the passive row; it
+      overrides both)
 (iv)  e_k <- sigma(logit(e_k) + gamma log(w_k + eps)), learnable gamma; prune e_k < theta_e
+      (``MemoryConfig.soft_existence=False``, the ladder's rows below "+ soft existence
+      management": no update, existence stays at its inserted value, so evidence prunes nothing;
+      non-finite slots are still freed and insertion still respects the cap)
 (v)   p_new_j = sigma(MLP_ins(q_j^obs,(L)) - lambda * score_j), learnable lambda; live Gaussians of
       tokens with p_new > 0.5 are inserted (straight-through: inserted existence carries p_new's
       gradient, so the loss reaches the insertion head).
@@ -18,7 +25,9 @@ of large objects. The evidence fed to the existence update is w_k times the size
 object, the object's total matched mass, which is ~1 when one observation token covers it
 (existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
 ``score_j`` is the total matched mass of token j (``insert_score="mass"``) or the paper's
-max_k A_jk scaled by the live count (``"max"``).
+max_k A_jk scaled by the live count (``"max"``). The evidence-only gate reads the same
+size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
+would depend on how many Gaussians its object has.
 
 An observation without any object token (every pixel no-hit: all depth NaN/0/inf) carries no
 evidence, so the write is skipped for that batch element (memory unchanged, inserted = pruned =
@@ -31,8 +40,10 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
-from gm_rl.config import MemoryConfig
+from gm_rl.config import MemoryConfig, check_choice
 from gm_rl.memory import ops
+
+EPS = 1e-6  # the paper's epsilon
 
 
 def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.03) -> torch.Tensor:
@@ -66,6 +77,7 @@ class MemoryWriter(nn.Module):
 
     def __init__(self, mem: MemoryConfig, obs_dim: int, time_dim: int, eta_hidden: int):
         super().__init__()
+        check_choice("memory.eta_mode", mem.eta_mode)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -77,11 +89,21 @@ class MemoryWriter(nn.Module):
             self.mlp_ins[-1].bias.fill_(2.0)  # and by inserting what nothing matches
         self.gamma = nn.Parameter(torch.tensor(0.5))
         self.lam = nn.Parameter(torch.tensor(4.0))
+        self.eta_a = self.eta_b = None
+        if mem.eta_mode == "evidence":
+            # eta = sigma(a log(w + eps) + b): b = -2 starts a fully matched object (w = 1) at the
+            # MLP gate's initial eta (sigma(-2) ~ 0.12), a = 1 makes eta ~ w e^b for weak evidence
+            self.eta_a = nn.Parameter(torch.tensor(1.0))
+            self.eta_b = nn.Parameter(torch.tensor(-2.0))
 
-    def gate(self, h_obs, w, time_features) -> torch.Tensor:
-        """eta [B,N] in (0,1) from h~ [B,N,d], w [B,N], PE_T^rel [B,N,2N_T]."""
+    def gate(self, h_obs, w, time_features, evidence=None) -> torch.Tensor:
+        """eta [B,N] in (0,1) from h~ [B,N,d], w [B,N], PE_T^rel [B,N,2N_T] (``eta_mode="mlp"``) or
+        from ``evidence`` [B,N] alone (``eta_mode="evidence"``; default: ``w``)."""
         if self.mem.fixed_eta is not None:
             return torch.full_like(w, float(self.mem.fixed_eta))
+        if self.mem.eta_mode == "evidence":
+            evidence = w if evidence is None else evidence
+            return torch.sigmoid(self.eta_a * torch.log(evidence + EPS) + self.eta_b)
         return torch.sigmoid(self.mlp_eta(torch.cat([h_obs, w.unsqueeze(-1), time_features], -1)).squeeze(-1))
 
     def forward(
@@ -111,17 +133,19 @@ class MemoryWriter(nn.Module):
         n_live = valid.sum(-1, keepdim=True).clamp(min=1).float()
         w = ops.match_evidence(match)
         h_obs = ops.soft_aggregate(match, q_obs)
-        eta = self.gate(h_obs, w, time_features) * valid
+        evidence = w * object_sizes_of_slots(memory)  # the object's matched mass (module docstring)
+        eta = self.gate(h_obs, w, time_features, evidence) * valid
 
         anchor = memory.get("mean") if self.mem.literal_update else ops.object_centroid_of_slots(memory)
         disp = ops.soft_displacement(match, obs_centroid, anchor, literal=self.mem.literal_update)
         updated = ops.update_positions(memory, disp, eta, t)
-        evidence = w * object_sizes_of_slots(memory)
-        existence = ops.update_existence(
-            updated.get("existence"), evidence, self.gamma,
-            visibility_mask=visible if self.mem.visibility_aware else None, valid=valid,
-        )
-        updated.set("existence", existence)
+        if self.mem.soft_existence:
+            existence = ops.update_existence(
+                updated.get("existence"), evidence, self.gamma,
+                visibility_mask=visible if self.mem.visibility_aware else None, valid=valid,
+            )
+            updated.set("existence", existence)
+        # without soft existence, prune only frees corrupted (non-finite) slots: existence is unchanged
         updated, pruned = ops.prune(updated, self.mem.existence_threshold)
 
         if self.mem.insert_score == "mass":

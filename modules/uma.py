@@ -15,7 +15,8 @@ Beyond the paper, and why:
   says) and across queries (the paper's (N_o+K) x N_m matrix, broadcast): it only depends on the
   entry's age, and sharing keeps the cost linear in N.
 - log(e_k) is added to the logits (DESIGN section 5), so soft existence shapes the readout and
-  the action loss reaches e_k; invalid slots are masked out.
+  the action loss reaches e_k; invalid slots are masked out. ``existence_bias=False``
+  (``MemoryConfig.soft_existence=False``, the ablation without soft existence) leaves it out.
 - A learned null key/value per layer ("attention sink") absorbs the attention of observations
   that match nothing, so an empty memory is well defined and 1 - mass-on-null measures matching.
 - Observation rows get a geometric prior -||mu_bar_j - c_k||^2 / (2 sigma^2), c_k the centroid of
@@ -33,6 +34,25 @@ import torch
 from torch import nn
 
 NEG_INF = -1e9
+
+
+def geometric_prior(log_sigma, obs_centroid, mem_centroid, num_read: int = 0):
+    """-||mu_bar_j - c_k||^2 / (2 sigma^2) for the observation rows (obs_centroid [B,N_o,3] against
+    mem_centroid [B,N,3]), then ``num_read`` rows of 0: [B, N_o+num_read, N]; None without sigma."""
+    if log_sigma is None:
+        return None
+    dist2 = torch.cdist(obs_centroid, mem_centroid).square()
+    prior = -dist2 / (2 * torch.exp(2 * log_sigma))
+    if not num_read:
+        return prior
+    return torch.cat([prior, prior.new_zeros(prior.shape[0], num_read, prior.shape[2])], 1)
+
+
+def entry_bias(time_bias: nn.Module, time_features, existence, use_existence: bool = True):
+    """B_T = MLP_T(PE_T^rel(t_m, t)) [B,N] from time_features [B,N,2N_T], plus log(e_k) (existence
+    [B,N]) when ``use_existence``."""
+    bias = time_bias(time_features).squeeze(-1)
+    return bias + torch.log(existence.clamp(min=1e-6)) if use_existence else bias
 
 
 class TimeBiasedCrossAttention(nn.Module):
@@ -93,9 +113,11 @@ class UnifiedMemoryAttention(nn.Module):
     """
 
     def __init__(
-        self, dim: int, heads: int, layers: int, ffn_mult: int, time_dim: int, llm_dim: int, match_sigma: float | None = 0.05
+        self, dim: int, heads: int, layers: int, ffn_mult: int, time_dim: int, llm_dim: int,
+        match_sigma: float | None = 0.05, existence_bias: bool = True,
     ):
         super().__init__()
+        self.existence_bias = existence_bias
         self.log_sigma = None if match_sigma is None else nn.Parameter(torch.tensor(math.log(match_sigma)))
         self.layers = nn.ModuleList([UMALayer(dim, heads, ffn_mult) for _ in range(layers)])
         self.time_bias = nn.Sequential(nn.Linear(time_dim, 32), nn.ReLU(), nn.Linear(32, 1))
@@ -103,17 +125,17 @@ class UnifiedMemoryAttention(nn.Module):
 
     def geometric_prior(self, obs_centroid, mem_centroid, num_read: int):
         """-||mu_bar_j - c_k||^2 / (2 sigma^2) for observation rows, 0 for read rows: [B, N_o+K, N]."""
-        if self.log_sigma is None:
-            return None
-        dist2 = torch.cdist(obs_centroid, mem_centroid).square()
-        prior = -dist2 / (2 * torch.exp(2 * self.log_sigma))
-        return torch.cat([prior, prior.new_zeros(prior.shape[0], num_read, prior.shape[2])], 1)
+        return geometric_prior(self.log_sigma, obs_centroid, mem_centroid, num_read)
+
+    def entry_bias(self, time_features, existence):
+        """Per-entry logit bias [B,N]: B_T = MLP_T(PE_T^rel) (+ log e_k with soft existence)."""
+        return entry_bias(self.time_bias, time_features, existence, self.existence_bias)
 
     def forward(self, q_obs, obs_mask, q_read, mem_tokens, mem_valid, time_features, existence, obs_centroid, mem_centroid):
         n_o = q_obs.shape[1]
         q = torch.cat([q_obs, q_read], 1)
         pad = torch.cat([~obs_mask, torch.zeros(q_read.shape[:2], dtype=torch.bool, device=q.device)], 1)
-        bias = self.time_bias(time_features).squeeze(-1) + torch.log(existence.clamp(min=1e-6))
+        bias = self.entry_bias(time_features, existence)
         query_bias = self.geometric_prior(obs_centroid, mem_centroid, q_read.shape[1])
         probs = None
         for layer in self.layers:
