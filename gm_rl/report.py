@@ -10,7 +10,7 @@ import csv
 import os
 from pathlib import Path
 
-LOSS_KEYS = ("loss", "action", "complete", "temporal", "update")
+LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target")
 
 
 def write_csv(path, rows: list) -> None:

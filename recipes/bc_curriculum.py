@@ -49,6 +49,8 @@ class Args:
     demo_dir: str = "data/demos"  # dataset per task: <demo_dir>/<env_id>_<cameras>_<size>_k<demo-subtasks>
     demo_workers: int = 2
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
+    extra_data: str = ""  # comma list of more dataset roots trained on in full (e.g. DAgger rounds: recipes/dagger.py)
+    init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
     pretrain_batch: int = 64  # single steps per phase-1 batch
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the phase-2 iterations
@@ -182,6 +184,12 @@ def main(argv=None):
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
         episodes += cache_dataset(ds, policy, idx, progress=lead)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
+    for root in [r for r in args.extra_data.split(",") if r]:
+        ds = DemoDataset(root)
+        if lead:
+            print(f"extra data {root}: {ds}")
+        episodes += cache_dataset(ds, policy, progress=lead)
+        subtasks += [m["num_subtasks"] for m in ds.metas]
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     policy.to(device)
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -193,6 +201,9 @@ def main(argv=None):
     # ---- 3. training with the curriculum (resumes from checkpoint.pt) ----------------------
     ckpt_path = str(run / "checkpoint.pt")
     history, start_iter = [], 0
+    if args.init_from and not os.path.exists(ckpt_path):
+        policy.load_state_dict(load_checkpoint(args.init_from, map_location=device)["policy"])
+        print(f"initialised from {args.init_from}")
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)
         policy.load_state_dict(state["policy"])

@@ -33,6 +33,7 @@ it on load. One collection per dataset at a time.
 """
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -184,8 +185,12 @@ def _unbatch(td: TensorDictBase) -> TensorDictBase:
     return td.squeeze(0) if td.batch_dims == 1 and td.batch_size[0] == 1 else td
 
 
-def record_episode(env, policy, *, max_steps: int | None = None):
+def record_episode(env, policy, *, max_steps: int | None = None, label_key=None):
     """Run one episode from a reset (seed the env first) and keep it compact as it goes.
+
+    ``label_key``: store ``td[label_key]`` as each row's ``"action"`` (the BC target) and the action
+    the env executed as ``"executed_action"`` (DAgger: ``gm_rl.data.dagger``); None stores the
+    executed action as ``"action"``.
 
     Returns ``(steps [T] TensorDict, final [] TensorDict, instructions list[str], codecs dict)``.
     Rows are encoded each step (no second copy of the next observation), so memory grows by
@@ -200,7 +205,11 @@ def record_episode(env, policy, *, max_steps: int | None = None):
     for _ in range(max_steps):
         td = env.step(policy(td))
         nxt = td.get("next")
-        row = _unbatch(td.select(*keys, "action"))
+        if label_key is None:
+            row = _unbatch(td.select(*keys, "action"))
+        else:
+            row = _unbatch(td.select(*keys, label_key).rename_key_(label_key, "action"))
+            row.set("executed_action", _unbatch(td.select("action")).get("action"))
         row.set("next", _unbatch(nxt.select(*NEXT_KEYS, strict=False)))
         codecs = codecs if codecs is not None else codecs_for(row)
         strings.append(_unbatch_string(td.get(INSTRUCTION)))
@@ -518,7 +527,7 @@ def collect_episode(env, config: dict, index: int, k) -> dict:
     seed = config["seed"] + index
     env.set_seed(seed)
     policy = config["policy_factory"](env, seed)
-    steps, final, instructions, codecs = record_episode(env, policy)
+    steps, final, instructions, codecs = record_episode(env, policy, label_key=config.get("label_key"))
     success = bool(steps.get(("next", "success"))[-1].any())
     length = int(steps.batch_size[0])
     result = dict(index=index, seed=seed, length=length, success=success, num_subtasks=k)
@@ -603,6 +612,8 @@ def _open_dataset(config: dict) -> dict:
 
 
 def _qualname(fn) -> str:
+    if isinstance(fn, functools.partial):
+        return f"{_qualname(fn.func)}(**{fn.keywords})"
     return f"{getattr(fn, '__module__', '?')}.{getattr(fn, '__qualname__', type(fn).__name__)}"
 
 
@@ -749,7 +760,7 @@ def _short(indices: list, limit: int = 20) -> str:
 def collect_demos(out, env_id: str, episodes: int, *, num_subtasks=None, cameras: str = "three_view", image_size=128,
                   workers: int = 2, seed: int = 0, only_success: bool = True, max_episode_steps: int | None = None,
                   control_mode: str = "pd_ee_delta_pose", policy_factory=expert_policy, env_kwargs: dict | None = None,
-                  progress: bool = True, max_restarts: int = 3) -> dict:
+                  progress: bool = True, max_restarts: int = 3, label_key=None) -> dict:
     """Collect seed indices ``0..episodes-1`` of ``env_id`` into dataset ``out``; resumable.
 
     Seed index i always uses seed ``seed + i`` and sub-task count ``schedule(num_subtasks, i)``, so a
@@ -758,12 +769,12 @@ def collect_demos(out, env_id: str, episodes: int, *, num_subtasks=None, cameras
     own env. ``policy_factory(env, seed) -> policy`` must be picklable (a module-level function).
     A worker that dies (signal, segfault) is restarted on its unfinished indices, at most
     ``max_restarts`` times per worker's chunk (``WorkerCrashError`` after that); a Python exception
-    in a worker is re-raised at once.
+    in a worker is re-raised at once. ``label_key``: see ``record_episode`` (DAgger's expert labels).
     Returns the run summary (also appended to ``dataset.json``'s ``runs``).
     """
     config = dict(out=str(out), env_id=env_id, num_subtasks=num_subtasks, cameras=cameras, image_size=image_size,
                   seed=seed, only_success=only_success, max_episode_steps=max_episode_steps, control_mode=control_mode,
-                  policy_factory=policy_factory, env_kwargs=env_kwargs)
+                  policy_factory=policy_factory, env_kwargs=env_kwargs, label_key=label_key)
     start = time.time()
     info = _open_dataset(config)
     remove_stale_temp(out)
