@@ -37,6 +37,7 @@ from gm_rl.modules.gaussian_labeler import GaussianLabeler
 from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
+from gm_rl.modules.target_head import TargetHead, target_offsets
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -44,6 +45,7 @@ from gm_rl.policy import find_module
 
 OBS_KEEP = [("obs", "rgb"), ("obs", "depth"), ("obs", "intrinsics"), ("obs", "cam2world"), ("obs", "proprio")]
 TASK_KEEP = [("task", "subtask"), ("task", "subtask_done")]
+TARGET_KEYS = [("privileged", "target_pose"), ("privileged", "goal_pos")]  # L_target's labels, where a task has them
 
 
 def action_chunks(actions: torch.Tensor, horizon: int):
@@ -73,6 +75,9 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
     out.set(("task", "text_embedding"), text.embed(_strings(episode.get(("task", "instruction")))))
     for key in TASK_KEEP:
         out.set(key, episode.get(key))
+    if all(k in episode.keys(True, True) for k in TARGET_KEYS):
+        tcp = episode.get(("obs", "proprio"))[..., -7:-4].float()
+        out.set("target_offset", target_offsets(*(episode.get(k).float() for k in TARGET_KEYS), tcp))
     chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
     out.set("action_chunk", chunks)
     out.set("chunk_mask", chunk_mask)
@@ -99,7 +104,7 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
-LOSS_TERMS = ("action", "complete", "update", "temporal")
+LOSS_TERMS = ("action", "complete", "update", "temporal", "target")
 
 
 def _distributed() -> bool:
@@ -126,6 +131,7 @@ class SequenceBC:
         self.backbone = find_module(policy, Backbone)
         self.head = find_module(policy, DiffusionActionHead)
         self.completion = find_module(policy, CompletionHead)
+        self.target = find_module(policy, TargetHead) if cfg.policy.lambda_target > 0 else None
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
     def _in_policy_order(self, *modules):
@@ -136,8 +142,9 @@ class SequenceBC:
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
         td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
         for module in self._in_policy_order(
-                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion):
-            td = module(td)
+                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion, self.target):
+            if module is not None:
+                td = module(td)
         return td
 
     def step_losses(self, td: TensorDictBase, old_memory: TensorDictBase, pose_before: torch.Tensor):
@@ -171,7 +178,15 @@ class SequenceBC:
                                      noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True),
             "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")),
                                             mask, parts=True),
+            "target": self._target_parts(td, mask),
         }
+
+    def _target_parts(self, td: TensorDictBase, mask: torch.Tensor):
+        """L_target's (numerator, denominator); (0, 0) without the head or without labels."""
+        if self.target is None or "target_offset" not in td.keys():
+            zero = torch.zeros((), device=self.device)
+            return zero, zero
+        return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _reduce(self, parts: dict) -> dict:
         """{term: (numerator, denominator)} -> {term: numerator / denominator summed over ranks}."""
@@ -181,10 +196,11 @@ class SequenceBC:
         return {k: parts[k][0] / den[i].clamp(min=1.0).to(parts[k][0].dtype) for i, k in enumerate(LOSS_TERMS)}
 
     def weighted(self, losses: dict):
-        """The paper's total L from the four terms (tensors or floats)."""
+        """The paper's total L from its four terms, plus lambda_target L_target (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
-                + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"])
+                + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"]
+                + p.lambda_target * losses["target"])
 
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank

@@ -12,6 +12,7 @@ Order (each a TensorDictModule reading and writing named keys):
     Backbone                           [Z_mem; Z_2D; Z_L; Z_S] -> ("policy","context")
     DiffusionActionHead                context -> ("policy","action_chunk"), "action"
     CompletionHead                     context -> ("policy","completion_logit")
+    [TargetHead]                       context -> ("policy","target_offset")  (lambda_target > 0: training auxiliary)
     MemoryCommit                       keeps the write every k steps and at completion events
     [SubtaskTracker]                   tau += 1 on a predicted completion (subtask_source="predicted")
 
@@ -44,6 +45,7 @@ from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import MemoryCommit
 from gm_rl.modules.proprio_encoder import ProprioEncoder
 from gm_rl.modules.subtask_tracker import SubtaskTracker
+from gm_rl.modules.target_head import TargetHead
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -103,6 +105,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
                             p.diffusion_prediction, p.noise_samples),
         CompletionHead(d),
+    ] + ([TargetHead(d)] if p.lambda_target > 0 else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
     ] + ([SubtaskTracker()] if p.subtask_source == "predicted" else [])
     policy = TensorDictSequential(*modules)
