@@ -69,6 +69,17 @@ def _drop_memory(td):
     return td.exclude("memory", ("next", "memory"), ("uma", "match"), ("live",), ("objects",), ("policy", "z_2d"))
 
 
+class _RecordThenDrop:
+    """Collector ``postproc``: hand the batch [T] (memory included) to ``recorder``, then drop the memory."""
+
+    def __init__(self, recorder):
+        self.recorder = recorder
+
+    def __call__(self, td):
+        self.recorder(td.reshape(-1))
+        return _drop_memory(td)
+
+
 def _trace_row(step) -> dict | None:
     """Memory statistics of one step [] (None for a policy without memory)."""
     if ("uma", "eta") not in step.keys(True):
@@ -88,7 +99,7 @@ def _record(step, length: int) -> dict:
 
 @torch.no_grad()
 def evaluate(policy, env_factory, episodes: int, *, frames_per_batch: int = 64, progress: bool = True,
-             workers: int = 0, max_restarts: int = 3, seed: int | None = None) -> dict:
+             workers: int = 0, max_restarts: int = 3, seed: int | None = None, recorder=None) -> dict:
     """Run ``episodes`` full episodes; returns success rate, per-episode records and step traces.
 
     Returns ``dict(success_rate=float, episodes=[{success, length, subtasks_done}, ...] (``episodes``
@@ -110,14 +121,22 @@ def evaluate(policy, env_factory, episodes: int, *, frames_per_batch: int = 64, 
     exits with a positive code (a Python exception; its traceback is on stderr) raises
     ``EvalWorkerCrashError`` at once, as the same exception would in this process, and one that fails
     to start (torchrl re-raises its exception) is not restarted either.
+
+    ``recorder`` (``workers=0`` only): called with every collected batch, flattened to [T] steps in
+    collection order, *before* the memory is dropped from it, for analyses that need the memory of
+    every step (``gm_rl.memory_analysis.EpisodeRecorder``). The collector reuses its buffers: copy
+    what you keep. It also sees the steps collected past the last counted episode.
     """
+    if recorder is not None and workers > 0:
+        raise ValueError("evaluate(recorder=...) runs in this process only (workers=0)")
     if workers > 0:
         return _evaluate_in_workers(policy, env_factory, episodes, workers=workers, frames_per_batch=frames_per_batch,
                                     progress=progress, max_restarts=max_restarts, seed=seed)
     from torchrl.collectors import Collector
 
+    postproc = _drop_memory if recorder is None else _RecordThenDrop(recorder)
     collector = Collector(env_factory, policy, frames_per_batch=frames_per_batch, total_frames=-1,
-                          postproc=_drop_memory, auto_register_policy_transforms=False)
+                          postproc=postproc, auto_register_policy_transforms=False)
     records, trace = [], {"memory_size": [], "eta": [], "inserted": [], "pruned": [], "episode": []}
     length = 0
     bar = tqdm(total=episodes, desc="evaluating", disable=not progress)
