@@ -19,7 +19,8 @@ and it costs a third of training one model per horizon. Horizons beyond the long
 Resumable: a cell whose ``eval.json`` has every horizon (``cell_done``) is never run again; a
 half-finished one is started again with the same arguments and resumes from bc_curriculum's
 ``checkpoint.pt``. Each cell's arguments are kept in ``cell.json``; a cell already run with other
-arguments is refused (use another ``--out``). Variants whose resolved config and arguments are
+arguments is refused (use another ``--out``), except for more horizons: a finished cell asked for a
+horizon it lacks is evaluated again (its training is done, so bc_curriculum only evaluates). Variants whose resolved config and arguments are
 identical (``capacity_1024`` and ``full``) share one run. Before anything trains, every selected
 variant's overrides are resolved with bc_curriculum's ``recipe_config``: an override naming a config
 field that does not exist stops the grid with the variant and field named; with ``--no-collect``
@@ -131,6 +132,20 @@ def cell_argv(args: Args, variant: str, task: str, seed: int, run_name: str, hor
                    "--eval-subtasks", ",".join(str(h) for h in horizons), "--out", str(Path(args.out) / args.budget)]
 
 
+def _training_args(argv: list[str]) -> list[str]:
+    """A cell's arguments less its horizons: another horizon set re-evaluates the same trained model
+    (bc_curriculum resumes from its finished checkpoint and evaluates every horizon again)."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--eval-subtasks":
+            skip = True
+        elif not a.startswith("--eval-subtasks="):
+            out.append(a)
+    return out
+
+
 def plan(args: Args, bc=None) -> list[dict]:
     """The grid's cells with their run folder and bc_curriculum arguments, checked before anything
     runs: every variant's overrides resolve (``recipe_config``), datasets exist under --no-collect,
@@ -179,10 +194,10 @@ def plan(args: Args, bc=None) -> list[dict]:
             root = bc.dataset_root(parsed, c["task"])
             if not (root / "dataset.json").exists():
                 errors.append(f"variant {c['variant']!r}, {c['task']}: --no-collect but no dataset at {root}")
-        info = Path(c["run_dir"]) / "cell.json"  # 4. same arguments as before
+        info = Path(c["run_dir"]) / "cell.json"  # 4. same arguments as before (horizons may grow)
         if info.exists():
             before = json.loads(info.read_text()).get("argv")
-            if before != c["argv"]:
+            if _training_args(before or []) != _training_args(c["argv"]):
                 errors.append(f"{c['run_dir']} was run with other arguments:\n    before: {shlex.join(before or [])}"
                               f"\n    now:    {shlex.join(c['argv'])}\n    (use another --out, or delete the folder)")
     if errors:
@@ -271,7 +286,8 @@ def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None 
             run_dir = Path(c["run_dir"])
             run_dir.mkdir(parents=True, exist_ok=True)
             info_path = run_dir / "cell.json"
-            info = json.loads(info_path.read_text()) if info_path.exists() else {"argv": c["argv"], "sessions": []}
+            info = json.loads(info_path.read_text()) if info_path.exists() else {"sessions": []}
+            info["argv"] = c["argv"]  # plan() checked that only the horizons may differ
             session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_s": None, "status": "running"}
             info["sessions"].append(session)
             info_path.write_text(json.dumps(info, indent=1))

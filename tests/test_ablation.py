@@ -181,14 +181,19 @@ def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
     assert csv_lines[0].startswith("variant,task,horizon,seed,success") and len(csv_lines) == 1 + 3 * 2 * 2
 
 
-def test_more_horizons_later_reruns_the_cells(tmp_path):
+def test_more_horizons_later_reevaluates_and_other_arguments_are_refused(tmp_path):
     recipe = load_recipe()
     bc = recipe.load_bc()
     recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full"), train_cell=FakeTrainer(bc))
-    # the cell arguments include the horizons, so a new horizon set is a different cell: refused
-    with pytest.raises(SystemExit, match="other arguments"):
-        recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full", "--horizons", "2,5,10"),
-                    train_cell=FakeTrainer(bc))
+    fake = FakeTrainer(bc)  # a horizon the cell lacks: the same run again (it resumes, then evaluates)
+    recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full", "--horizons", "2,5,10"), train_cell=fake)
+    assert fake.resumed == [ab.cell_run_name("full", HB, 0)]
+    fake = FakeTrainer(bc)
+    recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full", "--horizons", "5"), train_cell=fake)
+    assert fake.calls == []  # a subset of what it has
+    with pytest.raises(SystemExit, match="other arguments"):  # another training budget in the same folder
+        recipe.main(_argv(tmp_path, "--seeds", "0", "--variants", "full", "--iterations", "3"), train_cell=fake)
+    assert fake.calls == []
 
 
 def test_variants_with_the_same_config_share_one_run(tmp_path):
