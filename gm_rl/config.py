@@ -192,9 +192,18 @@ def as_dict(cfg) -> dict:
     return cfg
 
 
+LEGACY = {("memory", "tcp_relative"): False, ("policy", "lambda_target"): 0.0}
+"""Fields added after checkpoints were already written, with the value that reproduces a stored config
+that lacks them: it was trained before the field existed (e.g. without the TargetHead)."""
+
+
 def config_from_dict(data: dict) -> Config:
-    """Inverse of ``as_dict`` (e.g. a config stored in a checkpoint); unknown fields are refused."""
+    """Inverse of ``as_dict`` (e.g. a config stored in a checkpoint); unknown fields are refused and
+    fields the stored config predates take their ``LEGACY`` value."""
     cfg = Config()
+    for (section, key), value in LEGACY.items():
+        if section in data and key not in data[section]:
+            setattr(getattr(cfg, section), key, value)
     for section, values in data.items():
         if section == "name":
             cfg.name = values

@@ -183,6 +183,34 @@ def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
         after = trainer.single_step(batch)
     assert after["action"] < before["action"]
     assert before["update"] == before["temporal"] == 0.0
+    assert before["target"] == 0.0  # the synthetic episode has no target labels
+
+
+def test_target_head_learns_the_grounding_offsets(cfg):
+    from gm_rl.modules.target_head import target_offsets
+
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    episode = synthetic_episode()
+    t = episode.shape[0]
+    episode.set(("privileged", "target_pose"), torch.tensor([0.1, 0.2, 0.02, 1, 0, 0, 0]).expand(t, 7))
+    episode.set(("privileged", "goal_pos"), torch.tensor([-0.4, 0.0, 0.9]).expand(t, 3))
+    cached = cache_episode(episode, encoder, text, cfg.policy.horizon)
+    tcp = episode.get(("obs", "proprio"))[:, -7:-4]
+    label = cached["target_offset"]
+    torch.testing.assert_close(label[:, :3], ((torch.tensor([0.1, 0.2, 0.02]) - tcp) / 0.1).clamp(-5, 5))
+    assert label.abs().max() <= 5.0  # clipped
+    torch.testing.assert_close(label, target_offsets(episode.get(("privileged", "target_pose")),
+                                                     episode.get(("privileged", "goal_pos")), tcp))
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3))
+    batch = sample_steps([cached], [0], 8, torch.Generator().manual_seed(0))
+    torch.manual_seed(2)
+    before = trainer.single_step(batch)
+    for _ in range(5):
+        torch.manual_seed(2)
+        after = trainer.single_step(batch)
+    assert before["target"] > 0 and after["target"] < before["target"]
 
 
 def test_policy_never_reads_privileged(cfg):
@@ -227,3 +255,14 @@ def test_subtask_tracker_counts_rising_edges():
         tau, prev = td["next", "policy", "subtask"], td["next", "policy", "completed"]
         taus.append(tau.item())
     assert taus == [0, 1, 1, 1, 2]
+
+
+def test_a_stored_config_that_predates_a_field_gets_its_legacy_value():
+    from gm_rl.modules.target_head import TargetHead
+
+    stored = as_dict(get_config("tiny"))
+    del stored["policy"]["lambda_target"], stored["memory"]["tcp_relative"]
+    cfg = config_from_dict(stored)
+    assert cfg.policy.lambda_target == 0.0 and cfg.memory.tcp_relative is False
+    assert not any(isinstance(m, TargetHead) for m in make_policy(cfg).module)
+    assert config_from_dict(as_dict(get_config("tiny"))).policy.lambda_target == 1.0
