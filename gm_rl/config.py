@@ -43,6 +43,7 @@ class MemoryConfig:
     visibility_aware: bool = False  # decay existence only where a slot is observable (DESIGN section 5)
     fixed_eta: float | None = None  # passive memory ablation: a constant gate (overrides eta_mode)
     eta_mode: str = "mlp"  # "mlp": sigma(MLP_eta([h~; w; PE_T])) | "evidence": sigma(a log(w + eps) + b)
+    #   (the evidence gate reads w as the existence update does: times the slot's object size, MemoryWriter)
     soft_existence: bool = True  # False: no existence update (iv), no log(e) attention bias (ablation)
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
