@@ -472,6 +472,7 @@ class EpisodeRecorder:
             rows["size"] = batch.get(("uma", "memory_size")).reshape(-1).long()
         if ("privileged", "target_pose") in batch.keys(True, True):
             rows["target_pose"] = batch.get(("privileged", "target_pose")).float()
+        rows = {k: v.clone() for k, v in rows.items()}  # the collector overwrites its buffers next batch
         done = batch.get(("next", "done")).reshape(-1).bool()
         reach = range(len(self.episodes), len(self.episodes) + int(done.sum()) + 1)  # episodes this batch touches
         frames = None

@@ -243,6 +243,12 @@ def test_episode_recorder_splits_episodes_and_keeps_frames_of_the_rendered_one()
     assert "frames" not in rec.episodes[0] and "frames" in rec.episodes[1] and "frames" not in rec.episodes[2]
     assert rec.episodes[1]["frames"]["mean"].shape == (4, 8, 3) and rec.episodes[1]["frames"]["rgb"].shape == (4, 4, 4, 3)
     assert rec.episodes[0]["size"].tolist() == [3, 3, 3] and rec.episodes[0]["pixels"].shape == (3, 2)
+    # the collector reuses its buffers: what the recorder kept must not change when they are overwritten
+    batch = fake_batch(3, done_at=[])
+    rec(batch)
+    kept = rec._rows[0]["object_pose"].clone(), rec._rows[0]["eta"].clone()
+    batch.apply_(lambda x: x.zero_() if x.dtype.is_floating_point else x)
+    assert torch.equal(rec._rows[0]["object_pose"], kept[0]) and torch.equal(rec._rows[0]["eta"], kept[1])
     groups = ma.episode_eta_groups(rec.episodes)
     assert groups["background"].numel() == 9 and groups["static_objects"].numel() == 9 and groups["manipulated"].numel() == 0
 
