@@ -30,7 +30,8 @@ class EvalWorkerCrashError(RuntimeError):
 def eval_env_factory(env_id: str, config, *, num_subtasks: int, cameras: str, image_size: int, seed: int,
                      steps_per_subtask: int = 60):
     """A picklable zero-argument env constructor for the collector (``.seed``: its env's seed)."""
-    return _EnvFactory(env_id, config.memory, num_subtasks, cameras, image_size, seed, steps_per_subtask)
+    # the whole config: its policy.memory_type says which memory the env carries (Gaussian or 2D tokens)
+    return _EnvFactory(env_id, config, num_subtasks, cameras, image_size, seed, steps_per_subtask)
 
 
 class _EnvFactory:

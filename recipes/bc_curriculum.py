@@ -93,7 +93,10 @@ def recipe_config(args: Args):
     if args.preset == "tiny":
         # CPU budget: a smaller memory and live set than the tiny preset's, enough for these scenes,
         # and the visibility-aware existence so occluded objects (the cube under a lid) persist.
-        cfg = cfg.replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512, "memory.visibility_aware": True})
+        # 16 object tokens: a HiddenBin frame holds 14 segments (table, robot, 2 bins, 2 lids, 4 cubes,
+        # 4 markers); with 12 the two smallest, often the cube the instruction names, were dropped.
+        cfg = cfg.replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512, "memory.visibility_aware": True,
+                             "encoder.max_objects": 16})
     return apply_overrides(cfg, args.overrides)
 
 
@@ -178,7 +181,8 @@ def main(argv=None):
     # the frozen encoder's pixel sampling is seeded, so the cache (and a resumed run) is reproducible
     from gm_rl.modules.gaussian_encoder import GaussianEncoder
     from gm_rl.policy import find_module
-    find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
+    if cfg.policy.memory_type == "gaussian":  # the token2d variant has no Gaussian encoder
+        find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds

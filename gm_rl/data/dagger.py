@@ -97,5 +97,5 @@ def collect_dagger(out, env_id: str, checkpoint: str, episodes: int, *, beta: fl
     factory = functools.partial(mixture_policy, checkpoint=str(checkpoint), beta=beta)
     return collect_demos(out, env_id, episodes, num_subtasks=num_subtasks, cameras=cameras, image_size=image_size,
                          workers=workers, seed=seed, only_success=False, max_episode_steps=max_episode_steps,
-                         policy_factory=factory, env_kwargs={"memory": cfg.memory}, progress=progress,
+                         policy_factory=factory, env_kwargs={"memory": cfg}, progress=progress,
                          label_key=MixturePolicy.label_key)

@@ -1,0 +1,73 @@
+"""Does a policy head for the object its instruction names? Its first action on fresh layouts.
+
+    bash scripts/gm python recipes/grounding_probe.py runs/bc_curriculum/hb_tgt/checkpoint.pt --layouts 12
+
+At an episode's first step the arm is in its rest pose, so the only thing that tells the expert
+where to go is the scene plus the instruction (which cube, which bin). The probe resets the real
+simulator on ``--layouts`` seeds from the demonstrations' range (0..) and as many unseen ones
+(``--fresh-seed``..), and compares the policy's first action (one DDIM sample) with the scripted
+expert's. It prints the mean absolute error of the position action (x, y, z; units of 0.1 m), how
+often the x and y signs agree (0.5 = a coin flip on which side the cube is), and, for policies with
+a ``TargetHead``, its error on the TCP-to-object offset in cm. Cheap (about a second a layout):
+run it before spending an evaluation on a checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    p.add_argument("--env-id", default="GM-HiddenBin-v1")
+    p.add_argument("--layouts", type=int, default=12)
+    p.add_argument("--num-subtasks", type=int, default=3)
+    p.add_argument("--fresh-seed", type=int, default=30_000)
+    return p.parse_args(argv)
+
+
+def probe(policy, env, expert, seeds) -> dict:
+    """First-step comparison over ``seeds``: {"mae_xyz", "sign_agree_xy", "target_cm"}."""
+    errs, agree, target_cm = [], [], []
+    for seed in seeds:
+        env.set_seed(seed)
+        td = env.reset()
+        label = expert(td.clone()).get("action").reshape(-1)
+        torch.manual_seed(seed)
+        with torch.no_grad():
+            out = policy(td.clone())
+        action = out.get("action").reshape(-1)
+        errs.append((action - label).abs()[:3])
+        agree.append((action[:2].sign() == label[:2].sign()).float())
+        if ("policy", "target_offset") in out.keys(True, True):
+            tcp = td.get(("privileged", "tcp_pose")).reshape(-1)[:3]
+            truth = (td.get(("privileged", "target_pose")).reshape(-1)[:3] - tcp) * 100
+            target_cm.append((out.get(("policy", "target_offset")).reshape(-1)[:3] * 10 - truth).norm())
+    result = dict(mae_xyz=torch.stack(errs).mean(0).tolist(), sign_agree_xy=torch.stack(agree).mean(0).tolist())
+    if target_cm:
+        result["target_cm"] = float(torch.stack(target_cm).mean())
+    return result
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from gm_rl.data.dagger import load_policy
+    from gm_rl.envs import make_env, make_expert
+
+    policy, cfg, trained = load_policy(args.checkpoint)
+    env = make_env(args.env_id, cameras=trained.get("cameras", "three_view"), image_size=trained.get("image_size", 64),
+                   memory=cfg, num_subtasks=args.num_subtasks)
+    expert = make_expert(env)
+    out = {}
+    for name, first in (("demo seeds", 0), ("fresh seeds", args.fresh_seed)):
+        out[name] = probe(policy, env, expert, range(first, first + args.layouts))
+        print(f"{name}: {json.dumps(out[name])}")
+    env.close()
+    return out
+
+
+if __name__ == "__main__":
+    main()
