@@ -264,11 +264,15 @@ def body_names(env) -> list:
 
 
 def load_policy_weights(policy, state_dict: dict) -> dict:
-    """Load a policy's ``state_dict`` even if modules were added to (or removed from) the policy since
-    it was saved: the entries ``module.<i>.*`` of the saved ``TensorDictSequential`` are matched
-    module by module, in order, to the modules of ``policy`` with exactly the same parameter names
-    and shapes. Returns dict(loaded=[module class names], fresh=[modules left at initialisation],
-    unused=[saved module indices matched to nothing])."""
+    """Load a policy's ``state_dict`` even if modules were added to (or removed from) the policy, or
+    parameters to a module, since it was saved: the entries ``module.<i>.*`` of the saved
+    ``TensorDictSequential`` are matched module by module, in order, to the modules of ``policy``,
+    first with exactly the same parameter names and shapes, else (``partial``) sharing at least 90%
+    of the smaller one's names with equal shapes, whose common entries are loaded.
+
+    Returns dict(loaded=[module class names], partial={class name: [entries left at
+    initialisation]}, fresh=[modules left at initialisation], unused=[saved indices matched to nothing]).
+    """
     saved: dict = {}
     for key, value in state_dict.items():
         head, _, rest = key.partition(".")
@@ -277,27 +281,36 @@ def load_policy_weights(policy, state_dict: dict) -> dict:
             continue
         saved.setdefault(int(index), {})[name] = value
     order = sorted(saved)
-    used, loaded, fresh = set(), [], []
+    used, loaded, partial, fresh = set(), [], {}, []
     pos = 0
     for module in policy.module:
-        own = module.state_dict()
+        own = {k: tuple(v.shape) for k, v in module.state_dict().items()}
         if not own:
             continue
-        shapes = {k: tuple(v.shape) for k, v in own.items()}
-        match = None
-        for j in range(pos, len(order)):
-            cand = saved[order[j]]
-            if {k: tuple(v.shape) for k, v in cand.items()} == shapes:
-                match = j
+        match, common = None, None
+        for exact in (True, False):
+            for j in range(pos, len(order)):
+                cand = {k: tuple(v.shape) for k, v in saved[order[j]].items()}
+                if exact and cand == own:
+                    match, common = j, set(own)
+                    break
+                shared = {k for k in set(cand) & set(own) if cand[k] == own[k]}
+                clash = any(cand[k] != own[k] for k in set(cand) & set(own))
+                if not exact and not clash and len(shared) >= 0.9 * min(len(cand), len(own)):
+                    match, common = j, shared
+                    break
+            if match is not None:
                 break
         if match is None:
             fresh.append(type(module).__name__)
             continue
-        module.load_state_dict(saved[order[match]])
+        module.load_state_dict({k: v for k, v in saved[order[match]].items() if k in common}, strict=False)
         used.add(order[match])
         loaded.append(type(module).__name__)
+        if common != set(own):
+            partial[type(module).__name__] = sorted(set(own) - common)
         pos = match + 1
-    return dict(loaded=loaded, fresh=fresh, unused=[i for i in order if i not in used])
+    return dict(loaded=loaded, partial=partial, fresh=fresh, unused=[i for i in order if i not in used])
 
 
 def with_labeler(policy):

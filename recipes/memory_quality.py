@@ -217,7 +217,8 @@ def main(argv=None):
             loaded = ma.load_policy_weights(policy, ckpt["policy"])
             memory_parts = {"GaussianEncoder", "ReadQueries", "GaussianMemory"}
             fresh = sorted(memory_parts & set(loaded["fresh"]))
-            weights = f"checkpoint (iteration {ckpt.get('iteration')})" + (f", untrained {', '.join(fresh)}" if fresh else "")
+            fresh += [f"{m} {', '.join(e)}" for m, e in loaded.get("partial", {}).items() if m in memory_parts]
+            weights = f"checkpoint (iteration {ckpt.get('iteration')})" + (f", untrained: {'; '.join(fresh)}" if fresh else "")
             row["weights_report"] = loaded
         else:
             weights = f"untrained init (seed {args.seed})"

@@ -149,6 +149,19 @@ def test_load_policy_weights_matches_modules_when_one_is_inserted():
     assert report["loaded"] == ["TensorDictModule", "TensorDictModule"] and report["fresh"] == ["TensorDictModule"]
     assert torch.equal(new.module[2].module.weight, old.module[1].module.weight)
     assert torch.equal(new.module[0].module.weight, old.module[0].module.weight)
+    # a module that gained a parameter since: its other entries load, the new one is reported
+    class Gated(torch.nn.Module):
+        def __init__(self, extra):
+            super().__init__()
+            self.a, self.b, self.c, self.d = (torch.nn.Linear(2, 2) for _ in range(4))
+            if extra:
+                self.gate = torch.nn.Parameter(torch.zeros(1))
+
+    older = TensorDictSequential(TensorDictModule(Gated(False), in_keys=["x"], out_keys=["y"]))
+    newer = TensorDictSequential(TensorDictModule(Gated(True), in_keys=["x"], out_keys=["y"]))
+    report = ma.load_policy_weights(newer, older.state_dict())
+    assert report["partial"] == {"TensorDictModule": ["module.gate"]}
+    assert torch.equal(newer.module[0].module.d.weight, older.module[0].module.d.weight)
 
 
 # ---------------------------------------------------------------------------- replay stream
