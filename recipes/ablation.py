@@ -20,8 +20,9 @@ Resumable: a cell whose ``eval.json`` has every horizon (``cell_done``) is never
 half-finished one is started again with the same arguments and resumes from bc_curriculum's
 ``checkpoint.pt``. Each cell's arguments are kept in ``cell.json``; a cell already run with other
 arguments is refused (use another ``--out``), except for more horizons: a finished cell asked for a
-horizon it lacks is evaluated again (its training is done, so bc_curriculum only evaluates). Variants whose resolved config and arguments are
-identical (``capacity_1024`` and ``full``) share one run. Before anything trains, every selected
+horizon it lacks is evaluated again (its training is done, so bc_curriculum only evaluates).
+Variants whose resolved config and arguments are identical (``capacity_1024`` and ``full``) share
+one run. Before anything trains, every selected
 variant's overrides are resolved with bc_curriculum's ``recipe_config``: an override naming a config
 field that does not exist stops the grid with the variant and field named; with ``--no-collect``
 every cell's dataset must exist.
