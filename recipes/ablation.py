@@ -22,10 +22,10 @@ half-finished one is started again with the same arguments and resumes from bc_c
 arguments is refused (use another ``--out``), except for more horizons: a finished cell asked for a
 horizon it lacks is evaluated again (its training is done, so bc_curriculum only evaluates).
 Variants whose resolved config and arguments are identical (``capacity_1024`` and ``full``) share
-one run. Before anything trains, every selected
-variant's overrides are resolved with bc_curriculum's ``recipe_config``: an override naming a config
-field that does not exist stops the grid with the variant and field named; with ``--no-collect``
-every cell's dataset must exist.
+one run. Before anything trains, every selected variant's overrides are resolved with
+bc_curriculum's ``recipe_config`` (and ``gm_rl.config.check_variants``): an override naming a config
+field that does not exist, or a value a switch does not take, stops the grid with the variant and
+field named; with ``--no-collect`` every cell's dataset must exist.
 
 Outputs, rewritten after every finished cell and at the end: ``<out>/results.csv`` (one row per
 variant x task x horizon x seed), ``<out>/summary.csv`` (mean and std over seeds), ``<out>/table.md``
