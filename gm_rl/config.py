@@ -89,7 +89,7 @@ class PolicyConfig:
 
     memory: bool = True  # False: the "w/o memory" baseline (no Z_mem; same backbone and heads)
     memory_type: str = "gaussian"  # "gaussian" (3D Gaussian memory) | "token2d" (MemoryVLA-style 2D token bank)
-    visual: str = "cnn"  # VisualTokenizer backend: "cnn" | "dinov2" | "siglip" (transformers configs/local weights)
+    visual: str = "cnn"  # VisualTokenizer backend: "cnn" | "dinov2" | "siglip" (transformers configs/local weights) | "none" (None)
     visual_path: str | None = None  # local folder of a DINOv2 / SigLIP vision tower
     visual_grid: int = 2  # cnn: tokens per view = grid x grid
     visual_hidden: int = 32

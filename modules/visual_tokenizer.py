@@ -3,7 +3,10 @@
 Default: a small CNN over each view's RGB-D image, average-pooled to a ``grid x grid`` map, so each
 view gives grid^2 tokens; a learned view embedding tells the views apart. Options (``PolicyConfig
 .visual``): ``"dinov2"`` / ``"siglip"`` vision towers from ``transformers`` configs or local weights
-(``gm_rl.modules.hf_vision.HFVisionTower``), frozen, with a trainable projection.
+(``gm_rl.modules.hf_vision.HFVisionTower``), frozen, with a trainable projection; ``"none"``: no
+2D tokens (``z_2d`` [B, 0, d]), so the scene reaches the policy only through its Gaussian object
+and memory tokens (a CNN trained from scratch on a few hundred layouts memorises them; see
+docs/RESULTS.md, session 4).
 
 Reads ``("obs","rgb")`` uint8 [B,V,H,W,3] and ``("obs","depth")`` float32 metres [B,V,H,W]; writes
 ``("policy","z_2d")`` [B, V*P, d].
@@ -49,7 +52,10 @@ class VisualTokenizer(TensorDictModuleBase):
     def __init__(self, dim: int, backend: str = "cnn", hidden: int = 32, grid: int = 2, path: str | None = None):
         super().__init__()
         self.backend = backend
-        if backend == "cnn":
+        self.dim = dim
+        if backend in (None, "none"):  # no 2D tokens: the policy sees the scene only through its Gaussian tokens
+            self.core = None
+        elif backend == "cnn":
             self.core = ConvTokens(dim, hidden, grid)
         elif backend in ("dinov2", "siglip"):
             from gm_rl.modules import hf_vision
@@ -57,7 +63,7 @@ class VisualTokenizer(TensorDictModuleBase):
             model = path or (hf_vision.tiny_dinov2_config() if backend == "dinov2" else hf_vision.tiny_siglip_config())
             self.core = hf_vision.HFVisionTower(model, dim)
         else:
-            raise ValueError(f"PolicyConfig.visual must be 'cnn', 'dinov2' or 'siglip', got {backend!r}")
+            raise ValueError(f"PolicyConfig.visual must be 'cnn', 'dinov2', 'siglip' or 'none', got {backend!r}")
         self.view_embedding = nn.Parameter(torch.randn(MAX_VIEWS, dim) * 0.02)
 
     def _check_inputs(self, rgb: torch.Tensor, depth: torch.Tensor | None) -> None:
@@ -76,6 +82,9 @@ class VisualTokenizer(TensorDictModuleBase):
         depth = tensordict.get(("obs", "depth")) if self.backend == "cnn" else None
         self._check_inputs(rgb, depth)
         b, v, h, w, _ = rgb.shape
+        if self.core is None:
+            tensordict.set(("policy", "z_2d"), rgb.new_zeros((b, 0, self.dim), dtype=self.view_embedding.dtype))
+            return tensordict
         images = rgb.float().permute(0, 1, 4, 2, 3).reshape(b * v, 3, h, w) / 255.0
         if depth is not None:
             depth = torch.nan_to_num(depth.float(), nan=0.0, posinf=0.0, neginf=0.0)

@@ -4,8 +4,9 @@
 
 At an episode's first step the arm is in its rest pose, so the only thing that tells the expert
 where to go is the scene plus the instruction (which cube, which bin). The probe resets the real
-simulator on ``--layouts`` seeds from the demonstrations' range (0..) and as many unseen ones
-(``--fresh-seed``..), and compares the policy's first action (one DDIM sample) with the scripted
+simulator on the first ``--layouts`` demonstration layouts (seed i with the training run's sub-task
+schedule, so the same scenes the policy was trained on) and as many unseen ones (``--fresh-seed``..,
+``--num-subtasks``), and compares the policy's first action (one DDIM sample) with the scripted
 expert's. It prints the mean absolute error of the position action (x, y, z; units of 0.1 m), how
 often the x and y signs agree (0.5 = a coin flip on which side the cube is), and, for policies with
 a ``TargetHead``, its error on the TCP-to-object offset in cm. Cheap (about a second a layout):
@@ -29,10 +30,12 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def probe(policy, env, expert, seeds) -> dict:
-    """First-step comparison over ``seeds``: {"mae_xyz", "sign_agree_xy", "target_cm"}."""
+def probe(policy, envs, seeds) -> dict:
+    """First-step comparison over ``seeds`` (``envs(seed) -> (env, expert)``): {"mae_xyz",
+    "sign_agree_xy", "target_cm"}."""
     errs, agree, target_cm = [], [], []
     for seed in seeds:
+        env, expert = envs(seed)
         env.set_seed(seed)
         td = env.reset()
         label = expert(td.clone()).get("action").reshape(-1)
@@ -57,15 +60,26 @@ def main(argv=None):
     from gm_rl.data.dagger import load_policy
     from gm_rl.envs import make_env, make_expert
 
+    from gm_rl.data.demos import schedule
+
     policy, cfg, trained = load_policy(args.checkpoint)
-    env = make_env(args.env_id, cameras=trained.get("cameras", "three_view"), image_size=trained.get("image_size", 64),
-                   memory=cfg, num_subtasks=args.num_subtasks)
-    expert = make_expert(env)
+    demo_ks = [int(k) for k in str(trained.get("demo_subtasks", args.num_subtasks)).split(",")]
+    built = {}
+
+    def envs(seed):
+        k = args.num_subtasks if seed >= args.fresh_seed else schedule(demo_ks, seed)
+        if k not in built:
+            env = make_env(args.env_id, cameras=trained.get("cameras", "three_view"),
+                           image_size=trained.get("image_size", 64), memory=cfg, num_subtasks=k)
+            built[k] = (env, make_expert(env))
+        return built[k]
+
     out = {}
-    for name, first in (("demo seeds", 0), ("fresh seeds", args.fresh_seed)):
-        out[name] = probe(policy, env, expert, range(first, first + args.layouts))
+    for name, first in (("demo layouts", 0), ("fresh layouts", args.fresh_seed)):
+        out[name] = probe(policy, envs, range(first, first + args.layouts))
         print(f"{name}: {json.dumps(out[name])}")
-    env.close()
+    for env, _ in built.values():
+        env.close()
     return out
 
 

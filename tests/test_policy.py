@@ -64,6 +64,12 @@ def test_visual_and_proprio_tokens_shapes_and_errors(cfg):
         ProprioEncoder(30, 64)(td)
     with pytest.raises(ValueError, match="visual"):
         VisualTokenizer(64, backend="resnet")
+    VisualTokenizer(64, backend="none")(td)  # no 2D tokens: the backbone reads Z_mem, Z_L and Z_S only
+    assert td["policy", "z_2d"].shape == (2, 0, 64)
+    backbone = Backbone(64, 384, CausalTransformer(64, 1, 4))
+    td.set(("uma", "z_mem"), torch.randn(2, 8, 64))
+    td.set(("task", "text_embedding"), torch.randn(2, 384))
+    assert torch.isfinite(backbone(td)["policy", "context"]).all()
 
 
 def test_backbone_is_causal_and_reads_all_streams():
