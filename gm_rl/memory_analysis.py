@@ -421,7 +421,7 @@ def stack_records(rows: list) -> dict:
     return {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
 
 
-def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_steps=()) -> dict:
+def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_steps=(), keep_frames: bool = False) -> dict:
     """Replay one recorded episode [T] (a ``DemoDataset.episode``) through ``stream`` from an empty
     memory. Returns a dict of per-step tensors [T, ...]:
 
@@ -433,19 +433,28 @@ def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_step
       the poses at step t, index 0 the background); ``pixels`` [T,K] (``body_pixel_counts``);
       ``object_pose`` [T,K,7]; ``subtask`` [T]; ``subtask_done`` [T] (completion at step t);
     - ``target_pose`` [T,7] when the episode records it;
-    - ``memories``: {t: memory [] (the memory read at step t)} for t in ``render_steps``.
+    - ``memories``: {t: memory [] (the memory read at step t)} for t in ``render_steps``;
+    - with ``keep_frames``, ``frames``: the memory read at every step (``RENDER_KEYS`` and ``body``)
+      and the first view's ``rgb``, ``intrinsics``, ``cam2world`` as [T, ...] tensors, the format of
+      ``EpisodeRecorder`` (``gm_rl.plots.behaviour_figures`` renders them).
     """
     k = episode.get(("privileged", "object_pose")).shape[-2]
     memory = stream.empty(1)
-    rows, memories = [], {}
+    rows, memories, frames = [], {}, []
     keep = set(int(t) for t in render_steps)
     for t in range(episode.shape[0]):
         td, committed = stream.step(episode[t:t + 1], memory, t)
         if t in keep:
             memories[t] = memory[0].clone()
+        if keep_frames:
+            frames.append(dict({key: memory.get(key).clone() for key in RENDER_KEYS}, body=memory.get(("label", "body_id")).clone()))
         rows.append(step_record(td, committed, k))
         memory = committed
     out = stack_records(rows)
+    if keep_frames:
+        out["frames"] = stack_records(frames)
+        out["frames"].update(rgb=episode.get(("obs", "rgb"))[:, 0].clone(), intrinsics=episode.get(("obs", "intrinsics"))[:, 0].clone(),
+                             cam2world=episode.get(("obs", "cam2world"))[:, 0].clone())
     if ("privileged", "target_pose") in episode.keys(True, True):
         out["target_pose"] = episode.get(("privileged", "target_pose")).float()
     out["memories"] = memories

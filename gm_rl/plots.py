@@ -205,3 +205,114 @@ def plot_image_grid(rows: list, path: str, *, row_labels=(), col_labels=(), titl
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def label_colors(body, num_bodies: int):
+    """Colours [N, 3] (torch float) of each Gaussian's ground-truth body: robot grey, background
+    beige, body k the k-th tab20 colour."""
+    import matplotlib
+    import torch
+
+    cmap = matplotlib.colormaps["tab20"]
+    table = torch.tensor([cmap(i % 20)[:3] for i in range(max(num_bodies, 1))], dtype=torch.float32)
+    b = body.long()
+    out = table[(b - 1).clamp(0, max(num_bodies - 1, 0))]
+    out = torch.where((b == 0).unsqueeze(-1), torch.tensor([0.85, 0.8, 0.65]), out)
+    return torch.where((b < 0).unsqueeze(-1), torch.tensor([0.45, 0.45, 0.45]), out)
+
+
+def memory_render_rows(frames: dict, eta, times, *, scale: int = 2, num_bodies: int, min_opacity: float = 0.6):
+    """The rows of the paper's qualitative memory figure at steps ``times`` of one episode.
+
+    frames: dict of [T, ...] tensors: the memory read at each step (``mean``, ``log_scale``, ``quat``,
+    ``opacity``, ``color``, ``valid``, ``body`` labels) and the first view's ``rgb`` [T,H,W,3],
+    ``intrinsics`` [T,3,3], ``cam2world`` [T,4,4]; eta [T, N]. Returns (rows, (lo, hi)): rows rgb,
+    memory colour render, eta heatmap on the paper's linear scale, eta heatmap of log10(eta) over
+    [lo, hi] (the episode's 1st-99th percentiles), ground-truth body; renders at ``scale`` x the
+    image size. The heatmap and label rows draw every Gaussian with opacity at least
+    ``min_opacity`` so that colour, not the (learned, often low) opacity, is what one sees.
+    """
+    import torch
+    from tensordict import TensorDict
+
+    from gm_rl.render import render_memory
+
+    live = eta[frames["valid"].bool()]
+    live = live[live > 0]
+    if live.numel():
+        lo, hi = (float(torch.log10(torch.quantile(live.double(), q))) for q in (0.01, 0.99))
+    else:
+        lo, hi = -6.0, 0.0
+    hi = hi if hi > lo else lo + 1.0
+    rows = [[], [], [], [], []]
+    for t in times:
+        mem = TensorDict({k: frames[k][t] for k in ("mean", "log_scale", "quat", "opacity", "color", "valid")}, batch_size=[])
+        solid = mem.clone()
+        solid.set("opacity", mem.get("opacity").clamp(min=min_opacity))
+        k = frames["intrinsics"][t].clone().float()
+        k[:2] *= scale
+        c2w = frames["cam2world"][t].float()
+        h, w = (int(x) * scale for x in frames["rgb"].shape[1:3])
+        rgb = frames["rgb"][t].numpy()
+        rows[0].append(np.repeat(np.repeat(rgb, scale, 0), scale, 1))
+        rows[1].append(render_memory(mem, k, c2w, h, w).numpy())
+        rows[2].append(render_memory(solid, k, c2w, h, w, eta=eta[t]).numpy())
+        scaled = ((torch.log10(eta[t].clamp(min=1e-12)) - lo) / (hi - lo)).clamp(0, 1)
+        rows[3].append(render_memory(solid, k, c2w, h, w, eta=scaled).numpy())
+        solid.set("color", label_colors(frames["body"][t], num_bodies))
+        rows[4].append(render_memory(solid, k, c2w, h, w).numpy())
+    return rows, (lo, hi)
+
+
+def _render_times(length: int, events, n: int) -> list:
+    """``n`` steps of an episode: the first, the last and the sub-task completions, then evenly spaced."""
+    picks = {0, length - 1, *[int(e) for e in events if 0 <= e < length]}
+    grid = [round(i * (length - 1) / max(n - 1, 1)) for i in range(n)]
+    for t in grid:
+        if len(picks) >= n:
+            break
+        picks.add(int(t))
+    return sorted(picks)[:n]
+
+
+def behaviour_figures(episodes: list, body_names, *, out: str, prefix: str, title: str, capacity: int | None = None,
+                      show: int = 0, render_times: int = 6, scale: int = 2, note: str = "") -> dict:
+    """The four memory-behaviour figures of ``recipes/memory_behaviour.py`` from episode records
+    (``gm_rl.memory_analysis.replay_episode`` / ``EpisodeRecorder`` dicts): (a) eta distribution of
+    manipulated vs background Gaussians over all episodes, (b) mean eta per body over episode
+    ``show``, (c) its memory size with inserts and prunes, (d) its memory renders with the eta
+    heatmap (when the episode kept ``frames``). Returns dict(paths, render_steps, render_log_range)."""
+    from gm_rl import memory_analysis as ma
+
+    os.makedirs(out, exist_ok=True)
+    paths = {}
+
+    def path(suffix):
+        paths[suffix] = os.path.join(out, f"{prefix}_{suffix}.png")
+        return paths[suffix]
+
+    groups = ma.episode_eta_groups(episodes)
+    plot_eta_distribution({g: v.numpy() for g, v in groups.items()}, path("eta_distribution"),
+                          title=f"eta of live memory Gaussians, {title}", note=note or "every live slot at every step")
+    show = min(show, len(episodes) - 1)
+    ep = episodes[show]
+    events = ep["subtask_done"].nonzero().flatten().tolist()
+    mean, count = ma.per_object_eta(ep["eta"], ep["body"].long(), ep["valid"], len(body_names))
+    cols = ma.per_object_columns(body_names)
+    series = {c: mean[:, i].numpy() for i, c in enumerate(cols) if count[:, i].any()}
+    counts = {c: count[:, i].numpy() for i, c in enumerate(cols) if count[:, i].any()}
+    plot_eta_over_time(series, path("eta_over_time"), events=events, counts=counts,
+                       title=f"mean eta per body, episode {show} ({ep['eta'].shape[0]} steps), {title}")
+    plot_memory_size(ep["size"].numpy(), ep["inserted"].numpy(), ep["pruned"].numpy(), path("memory_size"),
+                     capacity=capacity, events=events, title=f"memory size, episode {show}, {title}")
+    result = dict(paths=paths, render_steps=None, render_log_range=None)
+    if "frames" in ep:
+        times = _render_times(ep["eta"].shape[0], events, render_times)
+        rows, (lo, hi) = memory_render_rows(ep["frames"], ep["eta"], times, scale=scale, num_bodies=len(body_names))
+        plot_image_grid(
+            rows, path("renders"), col_labels=[f"step {t}" for t in times],
+            row_labels=["rgb (front)", "memory render", "eta heatmap\n(linear 0..1)",
+                        f"eta heatmap\n(log, 1e{lo:.1f}..1e{hi:.1f})", "ground-truth body"],
+            title=f"memory of episode {show} from the front camera (blue = preserve, red = update), {title}")
+        result.update(render_steps=times, render_log_range=[lo, hi])
+    return result

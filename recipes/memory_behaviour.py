@@ -64,63 +64,6 @@ class _Prebuilt:
         return self.env
 
 
-def _render_times(length: int, events: list, n: int) -> list:
-    """``n`` steps of an episode: the first, the last, the sub-task completions, then evenly spaced."""
-    picks = {0, length - 1, *[e for e in events if 0 <= e < length]}
-    for t in [round(i * (length - 1) / max(n - 1, 1)) for i in range(n)]:
-        if len(picks) >= n:
-            break
-        picks.add(int(t))
-    return sorted(picks)[:n] if len(picks) > n else sorted(picks)
-
-
-def _label_colors(body, num_bodies: int):
-    """Colours [N, 3] of the ground-truth body of each Gaussian (robot grey, background beige)."""
-    import matplotlib
-    import torch
-
-    cmap = matplotlib.colormaps["tab20"]
-    table = torch.tensor([cmap(i % 20)[:3] for i in range(num_bodies)], dtype=torch.float32)
-    b = body.long()
-    out = table[(b - 1).clamp(0, num_bodies - 1)]
-    out = torch.where((b == 0).unsqueeze(-1), torch.tensor([0.85, 0.8, 0.65]), out)
-    return torch.where((b < 0).unsqueeze(-1), torch.tensor([0.45, 0.45, 0.45]), out)
-
-
-def render_rows(frames: dict, eta, times: list, scale: int, num_bodies: int):
-    """Rows of figure (d): rgb, memory colour render, eta linear, eta log-scaled, body labels."""
-    import numpy as np
-    import torch
-    from tensordict import TensorDict
-
-    from gm_rl.render import render_memory
-    from gm_rl.render.rasterizer import rasterize_gaussians
-
-    valid_all = frames["valid"]
-    live = eta[valid_all]
-    live = live[live > 0]
-    lo, hi = (float(np.log10(np.percentile(live.numpy(), q))) for q in (1, 99)) if live.numel() else (-6.0, 0.0)
-    hi = hi if hi > lo else lo + 1.0
-    rows = [[], [], [], [], []]
-    for t in times:
-        mem = TensorDict({k: frames[k][t] for k in ("mean", "log_scale", "quat", "opacity", "color", "valid")}, batch_size=[])
-        k = frames["intrinsics"][t].clone()
-        k[:2] *= scale
-        c2w = frames["cam2world"][t]
-        h, w = (int(x) * scale for x in frames["rgb"].shape[1:3])
-        rgb = frames["rgb"][t].numpy()
-        rows[0].append(np.repeat(np.repeat(rgb, scale, 0), scale, 1))
-        rows[1].append(render_memory(mem, k, c2w, h, w).numpy())
-        rows[2].append(render_memory(mem, k, c2w, h, w, eta=eta[t]).numpy())
-        scaled = ((torch.log10(eta[t].clamp(min=1e-12)) - lo) / (hi - lo)).clamp(0, 1)
-        rows[3].append(render_memory(mem, k, c2w, h, w, eta=scaled).numpy())
-        colors = _label_colors(frames["body"][t], num_bodies)
-        img = rasterize_gaussians(mem.get("mean"), mem.get("log_scale"), mem.get("quat"), mem.get("opacity"), colors,
-                                  k, c2w, h, w, valid=mem.get("valid"), background=torch.ones(3))["color"]
-        rows[4].append(img.clamp(0, 1).numpy())
-    return rows, (lo, hi)
-
-
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -191,33 +134,13 @@ def main(argv=None):
 
     # ---- figures --------------------------------------------------------------------------
     prefix = args.prefix or f"memory_behaviour_{args.env_id}"
-    os.makedirs(args.out, exist_ok=True)
-    path = lambda suffix: os.path.join(args.out, f"{prefix}_{suffix}.png")  # noqa: E731
     title = f"{args.env_id}, {args.num_subtasks} sub-tasks, {len(episodes)} evaluation episodes of {Path(args.checkpoint).parent.name}"
-    plots.plot_eta_distribution({g: v.numpy() for g, v in groups.items()}, path("eta_distribution"),
-                                title=f"eta of live memory Gaussians, {title}",
-                                note=f"success {100 * out['success_rate']:.0f}%; every live slot at every step")
-    show = min(args.show_episode, len(episodes) - 1)
-    ep = episodes[show]
-    events = ep["subtask_done"].nonzero().flatten().tolist()
-    mean, count = ma.per_object_eta(ep["eta"], ep["body"].long(), ep["valid"], len(names))
-    cols = ma.per_object_columns(names)
-    series = {c: mean[:, i].numpy() for i, c in enumerate(cols) if count[:, i].any()}
-    counts = {c: count[:, i].numpy() for i, c in enumerate(cols) if count[:, i].any()}
-    plots.plot_eta_over_time(series, path("eta_over_time"), events=events, counts=counts,
-                             title=f"mean eta per body, episode {show} ({ep['eta'].shape[0]} steps), {title}")
-    plots.plot_memory_size(ep["size"].numpy(), ep["inserted"].numpy(), ep["pruned"].numpy(), path("memory_size"),
-                           capacity=cfg.memory.capacity, events=events, title=f"memory size, episode {show}, {title}")
-    if "frames" in ep:
-        times = _render_times(ep["eta"].shape[0], events, args.render_times)
-        rows, (lo, hi) = render_rows(ep["frames"], ep["eta"], times, args.render_scale, len(names))
-        plots.plot_image_grid(
-            rows, path("renders"), col_labels=[f"step {t}" for t in times],
-            row_labels=["rgb (front)", "memory render", "eta heatmap\n(linear 0..1)",
-                        f"eta heatmap\n(log, 1e{lo:.1f}..1e{hi:.1f})", "ground-truth body"],
-            title=f"memory of episode {show} rendered from the front camera (blue = preserve, red = update), {title}")
-        result["render_steps"] = times
-        result["render_log_range"] = [lo, hi]
+    figures = plots.behaviour_figures(
+        episodes, names, out=args.out, prefix=prefix, title=title, capacity=cfg.memory.capacity, show=args.show_episode,
+        render_times=args.render_times, scale=args.render_scale,
+        note=f"success {100 * out['success_rate']:.0f}%; every live slot at every step")
+    result.update(render_steps=figures["render_steps"], render_log_range=figures["render_log_range"],
+                  figures=figures["paths"])
     json_path = os.path.join(args.out, f"{prefix}.json")
     Path(json_path).write_text(json.dumps(_clean(result), indent=1))
     m, b = stats["manipulated"]["mean"], stats["background"]["mean"]

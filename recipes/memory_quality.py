@@ -63,6 +63,9 @@ def parse_args(argv=None):
     p.add_argument("--also-untrained", action="store_true", help="with --checkpoint: also run every variant untrained")
     p.add_argument("--seed", type=int, default=0, help="initialisation and encoder pixel-sampling seed")
     p.add_argument("--min-pixels", type=int, default=1, help="a body with fewer pixels in every view is occluded")
+    p.add_argument("--figures", default="", help="comma list of variants whose replay also gets the four memory-behaviour "
+                   "figures (recipes/memory_behaviour.py's) of episode --figures-episode")
+    p.add_argument("--figures-episode", type=int, default=0)
     p.add_argument("--out", default="docs")
     p.add_argument("--prefix", default=None, help="file name prefix (default: memory_quality_<env>)")
     return p.parse_args(argv)
@@ -118,9 +121,10 @@ def skip_reason(cfg, args, dataset_info: dict):
     return None
 
 
-def run_variant(policy, dataset, indices: list, seed: int, min_pixels: int, progress: bool = True):
+def run_variant(policy, dataset, indices: list, seed: int, min_pixels: int, progress: bool = True, frames_episode=None):
     """Replay ``indices`` of ``dataset`` through ``policy``'s memory stream; returns
-    (error table, per-body sums, eta groups, coverage, steps, seconds)."""
+    (error table, per-body sums, eta groups, coverage, steps, seconds, records); the record of
+    position ``frames_episode`` in ``indices`` keeps its frames (for figures)."""
     from tqdm import tqdm
 
     from gm_rl import memory_analysis as ma
@@ -128,8 +132,8 @@ def run_variant(policy, dataset, indices: list, seed: int, min_pixels: int, prog
     stream = ma.MemoryStream(policy, seed=seed)
     start = time.time()
     records = []
-    for i in tqdm(indices, desc="replaying", disable=not progress):
-        rec = ma.replay_episode(stream, dataset.episode(i))
+    for j, i in enumerate(tqdm(indices, desc="replaying", disable=not progress)):
+        rec = ma.replay_episode(stream, dataset.episode(i), keep_frames=j == frames_episode)
         rec.pop("memories")
         for key in ("eta", "body", "valid", "evidence"):  # keep what the eta summary needs, compactly
             rec[key] = rec[key].contiguous()
@@ -142,7 +146,7 @@ def run_variant(policy, dataset, indices: list, seed: int, min_pixels: int, prog
                     mean_size=float(sum(r["size"].float().sum() for r in records) / max(sum(r["size"].numel() for r in records), 1)),
                     inserted=int(sum(r["inserted"].sum() for r in records)), pruned=int(sum(r["pruned"].sum() for r in records)))
     steps = sum(r["size"].numel() for r in records)
-    return table, per_body, groups, coverage, steps, time.time() - start
+    return table, per_body, groups, coverage, steps, time.time() - start, records
 
 
 def _fmt(cell: dict) -> str:
@@ -226,7 +230,18 @@ def main(argv=None):
         row["weights"] = weights
         row["config"] = dict(memory={k: getattr(cfg.memory, k) for k in vars(cfg.memory)}, write_every=cfg.policy.write_every)
         print(f"{name} [{weights}]: replaying")
-        err_table, per_body, groups, coverage, steps, seconds = run_variant(policy, dataset, indices, args.seed, args.min_pixels)
+        figures = name in [f.strip() for f in args.figures.split(",")]
+        err_table, per_body, groups, coverage, steps, seconds, records = run_variant(
+            policy, dataset, indices, args.seed, args.min_pixels, frames_episode=args.figures_episode if figures else None)
+        if figures:
+            from gm_rl import plots
+
+            tag = "checkpoint" if ckpt is not None else "untrained"
+            row["figures"] = plots.behaviour_figures(
+                records, names, out=args.out, prefix=f"{args.prefix or f'memory_quality_{env_id}'}_{name}_{tag}",
+                title=f"{env_id} expert demonstrations, memory of variant {name} [{weights}]", capacity=cfg.memory.capacity,
+                show=args.figures_episode, note=f"{len(records)} replayed demonstrations (the expert acts); every live slot at every step")
+        del records
         row.update(table=err_table, coverage=coverage, steps=steps, seconds=seconds,
                    eta={g: ma.summarize(v) for g, v in groups.items()}, eta_ratio=ma.eta_ratio(groups),
                    per_body={names[k]: {c: dict(mean_cm=float(per_body[k, j, 0] / per_body[k, j, 1]) if per_body[k, j, 1] else None,

@@ -211,6 +211,19 @@ def test_replay_episode_records_every_step_and_a_memory_that_does_not_follow(fro
     assert table["moved"]["n"] >= 1 and per_body.shape == (1, 3, 2)
 
 
+def test_behaviour_figures_from_a_replay_with_frames(frozen_memory_policy, tmp_path):
+    from gm_rl import plots
+
+    rec = ma.replay_episode(ma.MemoryStream(frozen_memory_policy, seed=0), synthetic_episode(steps=3), keep_frames=True)
+    frames = rec["frames"]
+    assert frames["mean"].shape == (3, 256, 3) and frames["body"].shape == (3, 256) and frames["rgb"].shape == (3, 24, 24, 3)
+    assert torch.equal(frames["valid"], rec["valid"])  # the memory read at each step, like eta
+    out = plots.behaviour_figures([rec], ["box"], out=str(tmp_path), prefix="t", title="synthetic", capacity=256,
+                                  render_times=3, scale=1)
+    assert sorted(out["paths"]) == ["eta_distribution", "eta_over_time", "memory_size", "renders"]
+    assert all(os.path.getsize(p) > 1000 for p in out["paths"].values()) and out["render_steps"] == [0, 1, 2]
+
+
 def test_with_labeler_inserts_after_the_encoder(frozen_memory_policy):
     from gm_rl.modules.gaussian_encoder import GaussianEncoder
     from gm_rl.modules.gaussian_labeler import GaussianLabeler
