@@ -37,7 +37,7 @@ from gm_rl.modules.gaussian_labeler import GaussianLabeler
 from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
-from gm_rl.modules.target_head import TargetHead, target_offsets
+from gm_rl.modules.target_head import TargetHead, TargetPointer, target_offsets
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -131,7 +131,9 @@ class SequenceBC:
         self.backbone = find_module(policy, Backbone)
         self.head = find_module(policy, DiffusionActionHead)
         self.completion = find_module(policy, CompletionHead)
-        self.target = find_module(policy, TargetHead) if cfg.policy.lambda_target > 0 else None
+        self.target = None
+        if cfg.policy.lambda_target > 0:
+            self.target = find_module(policy, TargetPointer if cfg.policy.target_head == "pointer" else TargetHead)
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
     def _in_policy_order(self, *modules):

@@ -112,7 +112,8 @@ class PolicyConfig:
     lambda_complete: float = 1.0  # paper: lambda_c = 1.0, lambda_t = 0.1, lambda_u = 0.5
     lambda_temporal: float = 0.1
     lambda_update: float = 0.5
-    lambda_target: float = 1.0  # beyond the paper: L_target, the TargetHead's grounding auxiliary (0: no head)
+    lambda_target: float = 1.0  # beyond the paper: L_target, the grounding auxiliary (0: no head)
+    target_head: str = "mlp"  # "mlp": TargetHead on the context | "pointer": TargetPointer over object tokens
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones
 
 

@@ -13,6 +13,7 @@ Order (each a TensorDictModule reading and writing named keys):
     DiffusionActionHead                context -> ("policy","action_chunk"), "action"
     CompletionHead                     context -> ("policy","completion_logit")
     [TargetHead]                       context -> ("policy","target_offset")  (lambda_target > 0: training auxiliary)
+    (or [TargetPointer] before the Backbone: object tokens -> ("policy","target_offset"|"z_target"), target_head="pointer")
     MemoryCommit                       keeps the write every k steps and at completion events
     [SubtaskTracker]                   tau += 1 on a predicted completion (subtask_source="predicted")
 
@@ -45,7 +46,7 @@ from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import MemoryCommit
 from gm_rl.modules.proprio_encoder import ProprioEncoder
 from gm_rl.modules.subtask_tracker import SubtaskTracker
-from gm_rl.modules.target_head import TargetHead
+from gm_rl.modules.target_head import TargetHead, TargetPointer
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -99,13 +100,20 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         memory = GaussianMemory(config, tau)
         encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
         front = [encoder] + ([GaussianLabeler()] if labels else []) + [text, read, memory, visual]
+    if p.target_head not in ("mlp", "pointer"):
+        raise ValueError(f"PolicyConfig.target_head must be 'mlp' or 'pointer', got {p.target_head!r}")
+    pointer = p.lambda_target > 0 and p.target_head == "pointer"
+    if pointer and token2d:
+        raise ValueError("policy.target_head='pointer' points at Gaussian object tokens: use 'mlp' with memory_type='token2d'")
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
-        Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True),
+    ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau)] if pointer else []) + [
+        Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
+                 extra_keys=[("policy", "z_target")] if pointer else []),
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
                             p.diffusion_prediction, p.noise_samples),
         CompletionHead(d),
-    ] + ([TargetHead(d)] if p.lambda_target > 0 else []) + [
+    ] + ([TargetHead(d)] if p.lambda_target > 0 and not pointer else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
     ] + ([SubtaskTracker()] if p.subtask_source == "predicted" else [])
     policy = TensorDictSequential(*modules)

@@ -39,15 +39,16 @@ class CausalTransformer(nn.Module):
 class Backbone(TensorDictModuleBase):
     out_keys = [("policy", "context")]
 
-    def __init__(self, dim: int, text_dim: int, core: nn.Module, use_memory: bool = True):
+    def __init__(self, dim: int, text_dim: int, core: nn.Module, use_memory: bool = True, extra_keys=()):
         super().__init__()
         self.use_memory = use_memory
+        self.extra_keys = list(extra_keys)  # more token streams [B,n,d] (e.g. ("policy","z_target")), before the readout
         self.core = core
         self.proj_text = nn.Linear(text_dim, dim)
         self.stream = nn.Parameter(torch.randn(4, dim) * 0.02)  # which of Z_mem, Z_2D, Z_L, Z_S a token is
         self.readout = nn.Parameter(torch.randn(dim) * 0.02)
         keys = [("policy", "z_2d"), ("task", "text_embedding"), ("policy", "z_s")]
-        self.in_keys = ([("uma", "z_mem")] if use_memory else []) + keys
+        self.in_keys = ([("uma", "z_mem")] if use_memory else []) + keys + self.extra_keys
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         z_2d = tensordict.get(("policy", "z_2d")) + self.stream[1]
@@ -56,6 +57,7 @@ class Backbone(TensorDictModuleBase):
         parts = [z_2d, z_l, z_s]
         if self.use_memory:
             parts.insert(0, tensordict.get(("uma", "z_mem")) + self.stream[0])
+        parts += [tensordict.get(key) for key in self.extra_keys]
         readout = self.readout.expand(z_s.shape[0], 1, -1)
         hidden = self.core(torch.cat([*parts, readout], -2))
         tensordict.set(("policy", "context"), hidden[:, -1])

@@ -11,7 +11,7 @@ Keys (batch dims [B]; one batch dim, as in a rollout step):
   the sub-task index tau [B,1] (``subtask_key``: ``("task","subtask")`` or ``("policy","subtask")``);
   optionally ``"write_memory"`` [B,1] bool (default: write every step) and, for the
   visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
-- writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
+- writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "q_obs")`` [B,N_o,d], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
   ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
   ``("next", "memory", ...)``.
 
@@ -146,7 +146,7 @@ class GaussianMemory(TensorDictModuleBase):
         self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
         if mem.tcp_relative:
             self.in_keys.append(("obs", "proprio"))
-        self.out_keys = [("uma", k) for k in ("z_mem", "match", "eta", "p_new", "inserted", "pruned")] + [
+        self.out_keys = [("uma", k) for k in ("z_mem", "q_obs", "match", "eta", "p_new", "inserted", "pruned")] + [
             ("next", *k) for k in self.mem_keys
         ]
 
@@ -240,6 +240,7 @@ class GaussianMemory(TensorDictModuleBase):
                 memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
             )
         tensordict.set(("uma", "z_mem"), out["z_mem"])
+        tensordict.set(("uma", "q_obs"), out["q_obs"])  # the observation tokens after UMA (TargetPointer)
         tensordict.set(("uma", "match"), out["match"])
         for key, value in stats.items():
             tensordict.set(("uma", key), value)

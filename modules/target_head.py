@@ -49,3 +49,60 @@ class TargetHead(TensorDictModuleBase):
         mask = torch.ones_like(err, dtype=torch.bool) if mask is None else mask.reshape(err.shape)
         num, den = (err * mask).sum(), mask.sum()
         return (num, den) if parts else num / den.clamp(min=1)
+
+
+class TargetPointer(TensorDictModuleBase):
+    """A pointer over the observation's object tokens: which one is the sub-task's object, which its goal.
+
+    Beyond the paper, and why: the ``TargetHead`` above must learn to *select* the named object inside
+    attention before its regression can improve, and with the diffusion loss alongside it did not
+    (``recipes/grounding_probe.py``: moving the named cube 10 cm moved its prediction by < 0.1 cm).
+    A pointer (Vinyals et al. 2015) makes the selection the thing the loss acts on: two queries built
+    from the instruction and the sub-task index score the object tokens after UMA, and the predicted
+    offsets are the softmax-weighted TCP-relative offsets of the tokens' centroids (plus a learned
+    correction, e.g. a release point above a bin's centroid). A wrong choice costs L_target directly.
+    The two offsets and their Fourier features also enter the backbone as one token, Z_P.
+
+    Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask")`` [B,N_o,3] metres world /
+    [B,N_o], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
+    [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
+    0.1 m units), ``("policy","target_attention")`` [B,2,N_o] and ``("policy","z_target")`` [B,1,d].
+    """
+
+    out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
+
+    def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask")):
+        super().__init__()
+        self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("obs", "proprio"),
+                        ("task", "text_embedding"), subtask_key]
+        self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
+        self.query = nn.Linear(text_dim + 2 * time_bands, 2 * dim)
+        self.key = nn.Linear(dim, dim)
+        self.correction = nn.Linear(text_dim + 2 * time_bands, 6)
+        nn.init.zeros_(self.correction.weight)
+        nn.init.zeros_(self.correction.bias)
+        self.embed = nn.Sequential(nn.Linear(6 * 9, dim), nn.ReLU(), nn.Linear(dim, dim))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from gm_rl.encodings import pe_time
+
+        tokens, centroid = tensordict.get(("uma", "q_obs")), tensordict.get(("objects", "centroid"))
+        mask = tensordict.get(("objects", "mask")).bool()
+        tcp = tensordict.get(("obs", "proprio"))[..., -7:-4].to(centroid.dtype)
+        tau = tensordict.get(self.subtask_key).reshape(-1)
+        cond = torch.cat([tensordict.get(("task", "text_embedding")).to(tokens.dtype),
+                          pe_time(tau, 2 * self.time_bands, self.t_max).to(tokens.dtype)], -1)
+        b, n, d = tokens.shape
+        queries = self.query(cond).view(b, 2, d)
+        logits = queries @ self.key(tokens).transpose(1, 2) / d ** 0.5  # [B,2,N_o]
+        logits = logits.masked_fill(~mask.unsqueeze(1), -1e9)
+        attention = logits.softmax(-1)
+        rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
+        offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
+        bands = torch.arange(4, device=offset.device, dtype=offset.dtype)
+        angles = offset.unsqueeze(-1) * (2.0 ** bands) * (torch.pi / (2 * CLIP))
+        features = torch.cat([offset.unsqueeze(-1) / CLIP, angles.sin(), angles.cos()], -1).reshape(b, -1)
+        tensordict.set(("policy", "target_offset"), offset)
+        tensordict.set(("policy", "target_attention"), attention)
+        tensordict.set(("policy", "z_target"), self.embed(features).unsqueeze(1))
+        return tensordict

@@ -192,10 +192,12 @@ def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
     assert before["target"] == 0.0  # the synthetic episode has no target labels
 
 
-def test_target_head_learns_the_grounding_offsets(cfg):
+@pytest.mark.parametrize("head", ["mlp", "pointer"])
+def test_target_head_learns_the_grounding_offsets(cfg, head):
     from gm_rl.modules.target_head import target_offsets
 
     torch.manual_seed(0)
+    cfg = cfg.replace(**{"policy.target_head": head})
     policy = make_policy(cfg)
     encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
     episode = synthetic_episode()
