@@ -37,7 +37,7 @@ from gm_rl.modules.gaussian_labeler import GaussianLabeler
 from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
-from gm_rl.modules.target_head import TargetHead, TargetPointer, target_offsets
+from gm_rl.modules.target_head import TargetHead, TargetPointer, pointer_loss, target_offsets, target_slot
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -78,6 +78,10 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
     if all(k in episode.keys(True, True) for k in TARGET_KEYS):
         tcp = episode.get(("obs", "proprio"))[..., -7:-4].float()
         out.set("target_offset", target_offsets(*(episode.get(k).float() for k in TARGET_KEYS), tcp))
+        if encoder is not None:  # the pointer's label: the token of the sub-task's object
+            out.set("target_slot", target_slot(out.get(("live", "group")), out.get(("live", "label", "body_id")),
+                                               out.get(("privileged", "object_pose")),
+                                               episode.get(("privileged", "target_pose")).float(), encoder.cfg.max_objects))
     chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
     out.set("action_chunk", chunks)
     out.set("chunk_mask", chunk_mask)
@@ -188,6 +192,9 @@ class SequenceBC:
         if self.target is None or "target_offset" not in td.keys():
             zero = torch.zeros((), device=self.device)
             return zero, zero
+        if isinstance(self.target, TargetPointer):
+            return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
+                                td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True)
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _reduce(self, parts: dict) -> dict:

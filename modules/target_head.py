@@ -31,6 +31,20 @@ def target_offsets(target_pose: torch.Tensor, goal_pos: torch.Tensor, tcp_pos: t
     return out.clamp(-CLIP, CLIP)
 
 
+def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.Tensor, target_pose: torch.Tensor,
+                num_slots: int) -> torch.Tensor:
+    """The object token of the sub-task's object (the pointer's classification label).
+
+    group [T,M] live Gaussians' object slot (-1: dropped); body_id [T,M] their ground-truth body
+    (0: background, k+1: object k); object_pose [T,K,7] and target_pose [T,7] privileged (the target
+    *is* one of the objects) -> [T] int64: the slot holding most of the target's Gaussians, -1 if none.
+    """
+    body = (object_pose[..., :3] - target_pose[:, None, :3]).norm(dim=-1).argmin(-1) + 1  # [T]
+    mine = (body_id == body[:, None]) & (group >= 0)
+    counts = torch.nn.functional.one_hot(group.clamp(min=0), num_slots).mul(mine.unsqueeze(-1)).sum(1)  # [T,S]
+    return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
+
+
 class TargetHead(TensorDictModuleBase):
     in_keys = [("policy", "context")]
     out_keys = [("policy", "target_offset")]
@@ -51,6 +65,19 @@ class TargetHead(TensorDictModuleBase):
         return (num, den) if parts else num / den.clamp(min=1)
 
 
+def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,
+                 mask: torch.Tensor, parts: bool = False):
+    """``TargetHead.loss`` plus the cross-entropy of the object pointer's choice: attention [B,2,N_o],
+    slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``."""
+    num, den = TargetHead.loss(pred, label, mask, parts=True)
+    if slot is not None:
+        slot = slot.reshape(-1)
+        has = (slot >= 0) & mask.reshape(-1)
+        chosen = attention[:, 0].gather(1, slot.clamp(min=0).unsqueeze(1)).squeeze(1)
+        num = num + (-(chosen + 1e-6).log() * has).sum()
+    return (num, den) if parts else num / den.clamp(min=1)
+
+
 class TargetPointer(TensorDictModuleBase):
     """A pointer over the observation's object tokens: which one is the sub-task's object, which its goal.
 
@@ -61,7 +88,9 @@ class TargetPointer(TensorDictModuleBase):
     from the instruction and the sub-task index score the object tokens after UMA, and the predicted
     offsets are the softmax-weighted TCP-relative offsets of the tokens' centroids (plus a learned
     correction, e.g. a release point above a bin's centroid). A wrong choice costs L_target directly.
-    The two offsets and their Fourier features also enter the backbone as one token, Z_P.
+    The two offsets and their Fourier features also enter the backbone as one token, Z_P. In training
+    the object pointer is also told which token it should choose (``target_slot``, from the
+    privileged body labels; ``pointer_loss``), which turns the selection into a classification.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask")`` [B,N_o,3] metres world /
     [B,N_o], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
