@@ -11,9 +11,10 @@ t (``("memory", ...)``, before the write), so it is paired with that memory's la
 
 Definitions used by the recipes (``recipes/memory_behaviour.py``, ``recipes/memory_quality.py``):
 
-- *moved* body at step t: its position is more than ``MOVED_THRESHOLD`` (2 cm, the threshold of
-  ``gm_rl.losses.moved_bodies``) from where it was at the episode's first step (carried by the
-  robot, pushed, or placed by the task itself, e.g. HiddenBin's lids closing).
+- *moved* body at step t: at some step up to t its position was more than ``MOVED_THRESHOLD``
+  (2 cm, the threshold of ``gm_rl.losses.moved_bodies``) from where it was at the episode's first
+  step (carried by the robot, pushed, or placed by the task itself, e.g. HiddenBin's lids closing);
+  a body carried away and put back stays moved.
 - *manipulated* body of an episode: a body the task moves, i.e. moved at some step of the episode,
   or the current sub-task's target (``("privileged","target_pose")`` equal to its pose) at some
   step. With a policy that completes nothing the second part still names the task's first target
@@ -142,9 +143,10 @@ def per_object_columns(body_names) -> list:
 
 # ---------------------------------------------------------------------------- pure: bodies
 def moved_so_far(object_pose: torch.Tensor, threshold: float = MOVED_THRESHOLD) -> torch.Tensor:
-    """Whether each body is more than ``threshold`` metres from its first-step position:
-    object_pose [T, K, 7] (p, q wxyz) -> bool [T, K]."""
-    return (object_pose[..., :3] - object_pose[:1, :, :3]).norm(dim=-1) > threshold
+    """Whether each body has been more than ``threshold`` metres from its first-step position at
+    some step up to t (put back or not): object_pose [T, K, 7] (p, q wxyz) -> bool [T, K]."""
+    away = (object_pose[..., :3] - object_pose[:1, :, :3]).norm(dim=-1) > threshold
+    return away.long().cummax(0).values.bool()
 
 
 def target_bodies(object_pose: torch.Tensor, target_pose: torch.Tensor, tol: float = 1e-4) -> torch.Tensor:

@@ -19,8 +19,10 @@ recorded view's privileged segmentation: no camera sees it, e.g. HiddenBin's cub
 lid), else *moved* (more than 2 cm from its first-step position: carried by the expert, or placed
 by the task like HiddenBin's lids), else *static*; the background is its own column. The table's
 mean averages per-body errors over the pairs in which the memory holds at least one Gaussian of
-the body (n); bodies the memory lost (pruned, or never inserted) do not count, and how many pairs
-hold any Gaussian at all is reported as coverage.
+the body (n); bodies the memory lost (pruned, or never inserted) do not count: *coverage* is the
+share of the (step, body) pairs whose body some view had shown by that step in which the memory
+holds at least one Gaussian of it. A body's error averages all its Gaussians, stale and freshly
+re-inserted ones alike (a fresh one is exact: its label is taken where it is inserted).
 
 Variants: the names of ``gm_rl.ablation.VARIANTS`` (lists of ``recipes/bc_curriculum.py``
 arguments; a built-in ``full`` / ``fixed_eta`` table when that module is absent) or
@@ -140,8 +142,10 @@ def run_variant(policy, dataset, indices: list, seed: int, min_pixels: int, prog
         records.append(rec)
     table, per_body = ma.episode_error_tables(records, min_pixels=min_pixels)
     groups = ma.episode_eta_groups(records)
-    pairs = sum(int(r["count"][:, 1:].numel()) for r in records)
-    held = sum(int((r["count"][:, 1:] > 0).sum()) for r in records)
+    # coverage: of the (step, body) pairs whose body some view has shown by then, those the memory holds
+    seen = [(r["pixels"] >= min_pixels).long().cummax(0).values.bool() for r in records]
+    pairs = sum(int(s.sum()) for s in seen)
+    held = sum(int(((r["count"][:, 1:] > 0) & s).sum()) for r, s in zip(records, seen))
     coverage = dict(body_steps=pairs, held=held, fraction=held / max(pairs, 1),
                     mean_size=float(sum(r["size"].float().sum() for r in records) / max(sum(r["size"].numel() for r in records), 1)),
                     inserted=int(sum(r["inserted"].sum() for r in records)), pruned=int(sum(r["pruned"].sum() for r in records)))

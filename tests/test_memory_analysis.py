@@ -84,6 +84,9 @@ def test_moved_targets_and_manipulated_bodies():
     assert ma.target_bodies(pose, target).tolist() == [True, False, False]
     assert ma.manipulated_bodies(pose).tolist() == [False, True, False]
     assert ma.manipulated_bodies(pose, target).tolist() == [True, True, False]
+    back = pose.clone()
+    back[2:, 1, 0] = 0.0  # carried away at step 1, put back at step 2: still moved
+    assert ma.moved_so_far(back)[:, 1].tolist() == [False, True, True, True]
 
 
 def test_pixel_counts_and_categories():
