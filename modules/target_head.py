@@ -20,6 +20,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from gm_rl.modules.gaussian_tokens import pool_objects
+
 UNIT = 0.1  # metres per unit: one pd_ee_delta_pose position step
 CLIP = 5.0  # units: labels beyond 0.5 m are clipped (far targets only need a direction)
 
@@ -92,8 +94,8 @@ class TargetPointer(TensorDictModuleBase):
     the object pointer is also told which token it should choose (``target_slot``, from the
     privileged body labels; ``pointer_loss``), which turns the selection into a classification.
 
-    Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask")`` [B,N_o,3] metres world /
-    [B,N_o], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
+    Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
+    world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
     [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
     0.1 m units), ``("policy","target_attention")`` [B,2,N_o] and ``("policy","z_target")`` [B,1,d].
     """
@@ -102,8 +104,11 @@ class TargetPointer(TensorDictModuleBase):
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask")):
         super().__init__()
-        self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("obs", "proprio"),
-                        ("task", "text_embedding"), subtask_key]
+        self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
+                        ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
+        # the object pointer's keys see appearance only (mean colour, height, size): instructions name
+        # objects by colour, and with position in its keys it memorised the training layouts instead
+        self.appearance = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
         self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
         self.query = nn.Linear(text_dim + 2 * time_bands, 2 * dim)
         self.key = nn.Linear(dim, dim)
@@ -122,8 +127,12 @@ class TargetPointer(TensorDictModuleBase):
         cond = torch.cat([tensordict.get(("task", "text_embedding")).to(tokens.dtype),
                           pe_time(tau, 2 * self.time_bands, self.t_max).to(tokens.dtype)], -1)
         b, n, d = tokens.shape
-        queries = self.query(cond).view(b, 2, d)
-        logits = queries @ self.key(tokens).transpose(1, 2) / d ** 0.5  # [B,2,N_o]
+        colour = pool_objects(tensordict.get(("live", "color")), tensordict.get(("live", "group")), n)  # [B,N_o,3]
+        count = tensordict.get(("objects", "count")).to(tokens.dtype).reshape(b, n, 1)
+        looks = self.appearance(torch.cat([colour, centroid[..., 2:] * 10, (count + 1).log() / 5], -1))
+        keys = torch.stack([looks, self.key(tokens)], 1)  # [B,2,N_o,d]: object by looks, goal by the full token
+        queries = self.query(cond).view(b, 2, 1, d)
+        logits = (queries * keys).sum(-1) / d ** 0.5  # [B,2,N_o]
         logits = logits.masked_fill(~mask.unsqueeze(1), -1e9)
         attention = logits.softmax(-1)
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
