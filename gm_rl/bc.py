@@ -135,9 +135,8 @@ class SequenceBC:
         self.backbone = find_module(policy, Backbone)
         self.head = find_module(policy, DiffusionActionHead)
         self.completion = find_module(policy, CompletionHead)
-        self.target = None
-        if cfg.policy.lambda_target > 0:
-            self.target = find_module(policy, TargetPointer if cfg.policy.target_head == "pointer" else TargetHead)
+        heads = [m for m in policy.module if isinstance(m, (TargetPointer, TargetHead))]  # (make_policy picks one)
+        self.target = heads[0] if heads else None
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
     def _in_policy_order(self, *modules):

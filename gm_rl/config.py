@@ -113,7 +113,8 @@ class PolicyConfig:
     lambda_temporal: float = 0.1
     lambda_update: float = 0.5
     lambda_target: float = 1.0  # beyond the paper: L_target, the grounding auxiliary (0: no head)
-    target_head: str = "mlp"  # "mlp": TargetHead on the context | "pointer": TargetPointer over object tokens
+    target_head: str = "pointer"  # "pointer": TargetPointer over object tokens | "mlp": TargetHead on the context
+    # (memory_type="token2d" has no object tokens: it always gets the "mlp" head)
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones
 
 
@@ -194,7 +195,7 @@ def as_dict(cfg) -> dict:
     return cfg
 
 
-LEGACY = {("memory", "tcp_relative"): False, ("policy", "lambda_target"): 0.0}
+LEGACY = {("memory", "tcp_relative"): False, ("policy", "lambda_target"): 0.0, ("policy", "target_head"): "mlp"}
 """Fields added after checkpoints were already written, with the value that reproduces a stored config
 that lacks them: it was trained before the field existed (e.g. without the TargetHead)."""
 

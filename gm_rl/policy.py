@@ -102,9 +102,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         front = [encoder] + ([GaussianLabeler()] if labels else []) + [text, read, memory, visual]
     if p.target_head not in ("mlp", "pointer"):
         raise ValueError(f"PolicyConfig.target_head must be 'mlp' or 'pointer', got {p.target_head!r}")
-    pointer = p.lambda_target > 0 and p.target_head == "pointer"
-    if pointer and token2d:
-        raise ValueError("policy.target_head='pointer' points at Gaussian object tokens: use 'mlp' with memory_type='token2d'")
+    # the pointer chooses among Gaussian object tokens; a 2D token memory has none, so it gets the MLP head
+    pointer = p.lambda_target > 0 and p.target_head == "pointer" and not token2d
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau)] if pointer else []) + [

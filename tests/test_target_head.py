@@ -48,3 +48,18 @@ def test_pointer_offsets_follow_the_chosen_token_and_the_loss_rewards_the_right_
     # no slot label this step: only the regression counts
     torch.testing.assert_close(pointer_loss(pred, label, wrong, torch.tensor([-1]), mask),
                                pointer_loss(pred, label, right, torch.tensor([-1]), mask))
+
+
+def test_make_policy_picks_the_grounding_head():
+    from gm_rl.config import get_config
+    from gm_rl.modules.target_head import TargetHead
+    from gm_rl.policy import make_policy
+
+    def heads(**overrides):
+        policy = make_policy(get_config("tiny").replace(**overrides))
+        return [type(m).__name__ for m in policy.module if isinstance(m, (TargetHead, TargetPointer))]
+
+    assert heads() == ["TargetPointer"]  # the default
+    assert heads(**{"policy.target_head": "mlp"}) == ["TargetHead"]
+    assert heads(**{"policy.memory_type": "token2d"}) == ["TargetHead"]  # no object tokens to point at
+    assert heads(**{"policy.lambda_target": 0.0}) == []
