@@ -57,6 +57,13 @@ def parse_args(argv=None):
     return Args(**vars(p.parse_args(argv))), passthrough
 
 
+def _finished(run: Path, total: int) -> bool:
+    """Whether training run ``run`` has reached ``total`` iterations (its metrics.csv, written with
+    each checkpoint)."""
+    metrics = run / "metrics.csv"
+    return metrics.exists() and len(metrics.read_text().strip().splitlines()) - 1 >= total
+
+
 def main(argv=None):
     args, passthrough = parse_args(argv)
     sys.path.insert(0, str(Path(__file__).parent))
@@ -75,6 +82,10 @@ def main(argv=None):
         rounds.append(str(root))
         run_name = f"{args.run_name}_r{r}"
         last = r == args.rounds - 1
+        if not last and _finished(Path(args.out) / run_name, args.pretrain_iterations + args.iterations):
+            print(f"round {r}: {run_name} already trained")  # (a rerun with more --rounds skips re-caching it)
+            policy_ckpt = str(Path(args.out) / run_name / "checkpoint.pt")
+            continue
         bc_curriculum.main([
             "--run-name", run_name, "--env-ids", args.env_id, "--no-collect", "--demo-dir", args.demo_dir,
             "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--extra-data", ",".join(rounds),

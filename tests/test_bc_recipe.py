@@ -44,3 +44,31 @@ def test_curriculum_stages():
     recipe = load_recipe()
     stages = [recipe.curriculum_stage("2:0.5,5:0.25,10:0.25", i, 8) for i in range(8)]
     assert stages == [2, 2, 2, 2, 5, 5, 10, 10]
+
+
+@pytest.mark.slow
+def test_dagger_round_on_a_tiny_run(tmp_path):
+    """recipes/dagger.py: one round of relabelled rollouts from a tiny checkpoint, then training on
+    demonstrations + rollouts; a rerun finds everything done."""
+    recipe = load_recipe()
+    common = ["--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--demo-dir", str(tmp_path / "demos"),
+              "--out", str(tmp_path / "runs"), "--image-size", "32", "--cameras", "two_view",
+              "--pretrain-iterations", "1", "--pretrain-batch", "4", "--no-wandb",
+              "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
+    recipe.main(common + ["--run-name", "t", "--iterations", "0", "--eval-episodes", "0"])
+    spec = importlib.util.spec_from_file_location("dagger", RECIPE.parent / "dagger.py")
+    dagger = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = dagger
+    spec.loader.exec_module(dagger)
+    argv = ["--init", str(tmp_path / "runs" / "t" / "checkpoint.pt"), "--run-name", "d", "--rounds", "1",
+            "--episodes-per-round", "1", "--num-subtasks", "2", "--steps-per-subtask", "2", "--demos", "2",
+            "--demo-subtasks", "2", "--demo-dir", str(tmp_path / "demos"), "--data-dir", str(tmp_path / "dagger"),
+            "--pretrain-iterations", "1", "--eval-episodes", "0", "--out", str(tmp_path / "runs"),
+            "--", "--cameras", "two_view", "--image-size", "32", "--pretrain-batch", "4", "--no-wandb",
+            "--set", "memory.capacity=256", "--set", "encoder.live_gaussians=128"]
+    final = dagger.main(argv)
+    assert final.endswith("d_r0/checkpoint.pt") and Path(final).exists()
+    meta = json.loads(next((tmp_path / "dagger" / "d" / "round_0" / "episodes").glob("*/meta.json")).read_text())
+    assert meta["length"] == 4  # 2 steps per sub-task x 2 sub-tasks: a lost learner is cut off
+    rows = (tmp_path / "runs" / "d_r0" / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 2  # header + the one iteration
