@@ -42,7 +42,10 @@ class Backbone(TensorDictModuleBase):
     def __init__(self, dim: int, text_dim: int, core: nn.Module, use_memory: bool = True, extra_keys=()):
         super().__init__()
         self.use_memory = use_memory
-        self.extra_keys = list(extra_keys)  # more token streams [B,n,d] (e.g. ("policy","z_target")), before the readout
+        # more token streams [B,n,d] (e.g. ("policy","z_target")): in the sequence before the readout, and
+        # added to the context, since the action is nearly a function of the pointer's offsets and a
+        # policy that read them only through attention stayed timid closed loop (docs/RESULTS.md)
+        self.extra_keys = list(extra_keys)
         self.core = core
         self.proj_text = nn.Linear(text_dim, dim)
         self.stream = nn.Parameter(torch.randn(4, dim) * 0.02)  # which of Z_mem, Z_2D, Z_L, Z_S a token is
@@ -60,5 +63,8 @@ class Backbone(TensorDictModuleBase):
         parts += [tensordict.get(key) for key in self.extra_keys]
         readout = self.readout.expand(z_s.shape[0], 1, -1)
         hidden = self.core(torch.cat([*parts, readout], -2))
-        tensordict.set(("policy", "context"), hidden[:, -1])
+        context = hidden[:, -1]
+        for key in self.extra_keys:  # a skip connection: e.g. the pointer's offsets reach the heads directly
+            context = context + tensordict.get(key).mean(-2)
+        tensordict.set(("policy", "context"), context)
         return tensordict
