@@ -1,17 +1,21 @@
-"""``TargetHead``: an auxiliary readout of where the sub-task's object and goal are, from the TCP.
+"""The grounding auxiliary L_target: where the sub-task's object and goal are, seen from the TCP.
+
+Two heads (``PolicyConfig.target_head``): ``TargetPointer`` (the default) points at one of the
+observation's object tokens; ``TargetHead`` regresses from the backbone's context.
 
 Beyond the paper, and why: the diffusion loss alone did not teach the tiny policy to ground the
-instruction in the scene. After thousands of steps it fitted training actions closely and still
-headed for the wrong cube on layouts it had not seen (DOCS: RESULTS.md, "grounding"); the denoising
-target is a noisy, indirect signal for "which object is meant". Regressing the TCP-relative offsets
+instruction in the scene. After thousands of steps it fitted training actions closely, yet ignored
+where the named cube was (docs/RESULTS.md, session 4: ``recipes/grounding_probe.py``); the
+denoising target is a noisy, indirect signal for "which object is meant". Regressing the TCP-relative offsets
 of the sub-task's object and goal from the backbone's context gives that binding a direct,
 low-variance gradient. This is the auxiliary-task recipe of UNREAL (Jaderberg et al. 2017) and of
 state-prediction auxiliaries in visuomotor policies (e.g. Levine et al. 2016's pose
 prediction). The labels are privileged (``("privileged","target_pose"|"goal_pos")``) and used only
-by the loss; at inference the head's output is a diagnostic, not an input of anything.
+by the loss. ``TargetHead``'s output is a diagnostic at inference; ``TargetPointer``'s also feeds the
+backbone. Neither reads a privileged key.
 
-Keys: reads ``("policy","context")`` [B,d]; writes ``("policy","target_offset")`` [B,6]: (object -
-TCP, goal - TCP) in units of the controller's 0.1 m step.
+``TargetHead`` keys: reads ``("policy","context")`` [B,d]; writes ``("policy","target_offset")``
+[B,6]: (object - TCP, goal - TCP) in units of the controller's 0.1 m step.
 """
 from __future__ import annotations
 
