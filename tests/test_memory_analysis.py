@@ -2,7 +2,6 @@
 tensors), the replay stream on a synthetic scene, the evaluation recorder, and real episodes."""
 import math
 import os
-from pathlib import Path
 
 import pytest
 import torch
@@ -13,8 +12,6 @@ from gm_rl.config import get_config
 from gm_rl.memory.state import empty_memory
 from scenes import scene
 
-ROOT = Path(__file__).resolve().parent.parent
-DEMOS = ROOT / "data" / "demos" / "GM-HiddenBin-v1_three_view_64_k2-3"
 
 
 # ---------------------------------------------------------------------------- eta groups
@@ -291,14 +288,16 @@ def test_evaluate_rejects_a_recorder_with_workers():
 
 # ---------------------------------------------------------------------------- real data
 @pytest.mark.sim
-@pytest.mark.skipif(not DEMOS.is_dir(), reason=f"no demonstrations at {DEMOS}")
-def test_one_real_demo_step_through_the_replay():
+def test_one_real_demo_step_through_the_replay(tmp_path):
     """The first steps of a recorded expert demonstration of GM-HiddenBin-v1 through memory_quality's
-    core (``replay_episode``) with an untrained memory: labels, errors and categories are consistent."""
-    from gm_rl.data import DemoDataset
+    core (``replay_episode``) with an untrained memory: labels, errors and categories are consistent.
+    The demonstration is recorded here on the real simulator (3 steps), so a fresh clone runs it too."""
+    from gm_rl.data import DemoDataset, collect_demos
     from gm_rl.policy import make_policy
 
-    ds = DemoDataset(DEMOS)
+    collect_demos(tmp_path / "demos", "GM-HiddenBin-v1", 1, num_subtasks=2, image_size=64, workers=0,
+                  only_success=False, max_episode_steps=3, progress=False)
+    ds = DemoDataset(tmp_path / "demos")
     ep = ds.episode(0)[:2]
     cfg = get_config("tiny").replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512})
     torch.manual_seed(0)
