@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from tensordict import NonTensorStack, TensorDict
+from tensordict import NonTensorStack
 from torchrl.data import Composite, Unbounded
 
 from gm_rl.bc import SequenceBC, cache_episode, collate, sample_steps
