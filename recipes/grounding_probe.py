@@ -21,6 +21,8 @@ import json
 
 import torch
 
+from gm_rl.modules.gaussian_encoder import GaussianEncoder
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -80,10 +82,12 @@ def probe(policy, envs, seeds) -> dict:
             tcp = td.get(("privileged", "tcp_pose")).reshape(-1)[:3]
             truth = (td.get(("privileged", "target_pose")).reshape(-1)[:3] - tcp) * 100
             target_cm.append((out.get(("policy", "target_offset")).reshape(-1)[:3] * 10 - truth).norm())
-            moved_cm.append(sensitivity_cm(policy, td))
+            if isinstance(policy.module[0], GaussianEncoder):  # (a token2d policy has no Gaussians to move)
+                moved_cm.append(sensitivity_cm(policy, td))
     result = dict(mae_xyz=torch.stack(errs).mean(0).tolist(), sign_agree_xy=torch.stack(agree).mean(0).tolist())
     if target_cm:
         result["target_cm"] = float(torch.stack(target_cm).mean())
+    if moved_cm:
         result["sensitivity_cm_per_10cm"] = float(torch.tensor(moved_cm).nanmean())
     return result
 
