@@ -120,6 +120,16 @@ def dataset_root(args: Args, env_id: str) -> Path:
     return Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{args.demo_subtasks.replace(',', '-')}"
 
 
+def config_changes(stored: dict, current: dict) -> dict:
+    """{"section.field": (stored, current)} where a checkpoint's config differs from this run's;
+    fields the stored config predates count only if they change the model (``config.LEGACY``)."""
+    from gm_rl.config import as_dict, config_from_dict
+
+    stored = as_dict(config_from_dict(stored))  # fills the fields it predates with their legacy values
+    return {f"{section}.{k}": (v, current[section].get(k)) for section, fields in stored.items()
+            if isinstance(fields, dict) for k, v in fields.items() if current[section].get(k) != v}
+
+
 def init_distributed(device: str):
     """(rank, world size, device) under torchrun (creates the process group: NCCL for CUDA training,
     gloo on the CPU), else (0, 1, device)."""
@@ -210,6 +220,10 @@ def main(argv=None):
         print(f"initialised from {args.init_from}")
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)
+        changed = config_changes(state.get("config", {}), as_dict(cfg))
+        if changed:  # e.g. a run folder from an older version of the recipe's defaults
+            raise ValueError(f"{ckpt_path} was trained with another model config ({changed}: checkpoint, now); "
+                             f"resume with the same --set overrides, or use another --run-name")
         policy.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
         history, start_iter = state["history"], state["iteration"]

@@ -38,6 +38,8 @@ def test_tiny_end_to_end_run_and_resume(tmp_path):
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     assert json.loads((run / "config.json").read_text())["config"]["memory"]["capacity"] == 256
+    with pytest.raises(ValueError, match="policy.target_head"):  # another model config: refused, not half-loaded
+        recipe.main(common + ["--iterations", "3", "--set", "policy.target_head=mlp"])
 
 
 def test_curriculum_stages():
