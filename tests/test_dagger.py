@@ -3,7 +3,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from gm_rl.data.dagger import EXECUTED, MixturePolicy
+from gm_rl.data.dagger import MixturePolicy
+from gm_rl.data.demos import EXECUTED
 
 
 class Constant:
@@ -26,7 +27,7 @@ def _td():
 def test_mixture_executes_by_beta_and_always_labels_with_the_expert(beta, executed):
     policy = MixturePolicy(Constant(0.25), Constant(-0.5), beta, seed=0)
     td = policy(_td())
-    assert torch.all(td.get("action") == executed) and torch.all(td.get(EXECUTED) == executed)
+    assert torch.all(td.get("action") == executed)
     assert torch.all(td.get(MixturePolicy.label_key) == 0.25)
 
 

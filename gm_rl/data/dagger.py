@@ -22,7 +22,6 @@ import functools
 import torch
 from tensordict import TensorDictBase
 
-EXECUTED = "executed_action"
 _LEARNERS: dict = {}  # checkpoint path -> policy, per process: building one costs seconds
 
 
@@ -49,8 +48,8 @@ class MixturePolicy:
     """pi_i = beta * expert + (1 - beta) * learner, per step, recording the expert's label.
 
     Called on a single-env step tensordict (batch [] or [1]) that carries the learner's recurrent
-    state (an env built with ``make_env(..., memory=cfg)``). Writes ``"action"`` (executed, [.., 7])
-    and ``"executed_action"``; the expert's label goes to ``label_key`` for ``record_episode``.
+    state (an env built with ``make_env(..., memory=cfg)``). Writes ``"action"`` (the one executed,
+    [.., 7]) and the expert's label under ``label_key`` for ``record_episode``.
     """
 
     label_key = "expert_action"
@@ -67,7 +66,6 @@ class MixturePolicy:
             td = self.learner(td)
         if torch.rand((), generator=self.generator).item() < self.beta:
             td.set("action", label.to(td.get("action").dtype))
-        td.set(EXECUTED, td.get("action").clone())
         td.set(self.label_key, label)
         return td
 

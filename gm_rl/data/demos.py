@@ -57,6 +57,7 @@ NEXT_KEYS = ("reward", "done", "terminated", "truncated", "success", ("task", "s
 INSTRUCTION = ("task", "instruction")
 INSTRUCTION_INDEX = ("task", "instruction_index")
 DEPTH_SCALE = 1000.0  # uint16 millimetres
+EXECUTED = "executed_action"  # with record_episode(label_key=...): the action the env executed
 log = logging.getLogger(__name__)
 
 
@@ -209,7 +210,7 @@ def record_episode(env, policy, *, max_steps: int | None = None, label_key=None)
             row = _unbatch(td.select(*keys, "action"))
         else:
             row = _unbatch(td.select(*keys, label_key).rename_key_(label_key, "action"))
-            row.set("executed_action", _unbatch(td.select("action")).get("action"))
+            row.set(EXECUTED, _unbatch(td.select("action")).get("action"))
         row.set("next", _unbatch(nxt.select(*NEXT_KEYS, strict=False)))
         codecs = codecs if codecs is not None else codecs_for(row)
         strings.append(_unbatch_string(td.get(INSTRUCTION)))
