@@ -148,8 +148,7 @@ class SequenceBC:
         td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
         for module in self._in_policy_order(
                 self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion, self.target):
-            if module is not None:
-                td = module(td)
+            td = module(td)
         return td
 
     def step_losses(self, td: TensorDictBase, old_memory: TensorDictBase, pose_before: torch.Tensor):
