@@ -554,3 +554,16 @@ def episode_error_tables(episodes: list, *, min_pixels: int = 1, moved_threshold
     table = error_table(err, cnt, cat)
     table.update(occluded_split(err, cnt, cat, moved))
     return table, per_body
+
+
+def json_ready(x):
+    """JSON-ready copy of nested results: NaN/inf -> None, tensors -> lists, keys -> str."""
+    if isinstance(x, dict):
+        return {str(k): json_ready(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [json_ready(v) for v in x]
+    if hasattr(x, "tolist"):
+        return json_ready(x.tolist())
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

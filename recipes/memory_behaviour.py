@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -142,7 +141,7 @@ def main(argv=None):
     result.update(render_steps=figures["render_steps"], render_log_range=figures["render_log_range"],
                   figures=figures["paths"])
     json_path = os.path.join(args.out, f"{prefix}.json")
-    Path(json_path).write_text(json.dumps(_clean(result), indent=1))
+    Path(json_path).write_text(json.dumps(ma.json_ready(result), indent=1))
     m, b = stats["manipulated"]["mean"], stats["background"]["mean"]
     print(f"eta manipulated {m:.3g} (n={stats['manipulated']['n']}), background {b:.3g} (n={stats['background']['n']}), "
           f"ratio {ratio:.3g}; robot {stats['robot']['mean']:.3g} (n={stats['robot']['n']}), "
@@ -163,17 +162,6 @@ def _label_counts(ep: dict, num_bodies: int):
     return torch.zeros(num_bodies + 2, dtype=torch.long).scatter_add_(0, col[ep["valid"]], torch.ones_like(col[ep["valid"]]))
 
 
-def _clean(x):
-    """JSON-ready copy: NaN/inf -> None, tensors -> lists."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if hasattr(x, "tolist"):
-        return _clean(x.tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 if __name__ == "__main__":

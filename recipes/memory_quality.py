@@ -43,7 +43,6 @@ import argparse
 import csv
 import importlib.util
 import json
-import math
 import shlex
 import sys
 import time
@@ -159,16 +158,6 @@ def _fmt(cell: dict) -> str:
     return f"{cell['mean_cm']:.1f} ({cell['n']})"
 
 
-def _clean(x):
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if hasattr(x, "tolist"):
-        return _clean(x.tolist())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
 
 
 def main(argv=None):
@@ -279,6 +268,8 @@ def _names(env_id: str, dataset) -> list:
 
 
 def _write(args, env_id, indices, steps_total, results, names, source):
+    from gm_rl import memory_analysis as ma
+
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     prefix = args.prefix or f"memory_quality_{env_id}"
@@ -317,7 +308,7 @@ def _write(args, env_id, indices, steps_total, results, names, source):
                 w = csv.DictWriter(f, fieldnames=list(rows[0]))
                 w.writeheader()
                 w.writerows(rows)
-    (out / f"{prefix}.json").write_text(json.dumps(_clean(dict(
+    (out / f"{prefix}.json").write_text(json.dumps(ma.json_ready(dict(
         env_id=env_id, demo_dir=args.demo_dir, episodes=len(indices), steps=steps_total, min_pixels=args.min_pixels,
         body_names=names, variants_from=source, command=command, results=results)), indent=1))
     print("\n".join(lines))
