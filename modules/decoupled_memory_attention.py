@@ -30,7 +30,7 @@ import math
 import torch
 from torch import nn
 
-from gm_rl.modules.uma import UMALayer, entry_bias, geometric_prior
+from gm_rl.modules.uma import UMALayer, attention_outputs, entry_bias, geometric_prior
 
 
 def split_layers(layers: int) -> tuple:
@@ -92,10 +92,4 @@ class DecoupledMemoryAttention(nn.Module):
             q_obs, obs_mask, mem_tokens, mem_valid, time_features, existence, obs_centroid, mem_centroid
         )
         q_read_out = self.read(q_read, mem_tokens, mem_valid, time_features, existence)
-        return dict(
-            q_obs=q_obs_out,
-            q_read=q_read_out,
-            z_mem=self.read_proj(q_read_out),
-            match=match,
-            null=1.0 - match.sum(-1),
-        )
+        return attention_outputs(q_obs_out, q_read_out, self.read_proj, match)

@@ -103,6 +103,12 @@ class UMALayer(nn.Module):
         return self.norms[2](self.ffn(q) + q), probs
 
 
+def attention_outputs(q_obs, q_read, read_proj, match) -> dict:
+    """The outputs every memory attention returns (unified or decoupled): q_obs [B,N_o,d], q_read
+    [B,K,d], z_mem = read_proj(q_read) [B,K,d_llm], match [B,N_o,N] and null = 1 - matched mass [B,N_o]."""
+    return dict(q_obs=q_obs, q_read=q_read, z_mem=read_proj(q_read), match=match, null=1.0 - match.sum(-1))
+
+
 class UnifiedMemoryAttention(nn.Module):
     """L UMA layers over [Q_obs; Q_read] against memory tokens.
 
@@ -141,11 +147,4 @@ class UnifiedMemoryAttention(nn.Module):
         for layer in self.layers:
             q, probs = layer(q, pad, mem_tokens, bias, mem_valid, query_bias)
         match = probs[:, :n_o] * obs_mask.unsqueeze(-1)  # padded observation rows match nothing
-        q_obs_out, q_read_out = q[:, :n_o], q[:, n_o:]
-        return dict(
-            q_obs=q_obs_out,
-            q_read=q_read_out,
-            z_mem=self.read_proj(q_read_out),
-            match=match,
-            null=1.0 - match.sum(-1),
-        )
+        return attention_outputs(q[:, :n_o], q[:, n_o:], self.read_proj, match)
