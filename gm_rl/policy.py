@@ -120,6 +120,19 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     return policy
 
 
+def load_policy(checkpoint: str, overrides=()):
+    """(policy in eval mode, config, checkpoint state) of a BC checkpoint (sha256 checked): the
+    policy is rebuilt from the config stored with it, then ``--set``-style ``overrides``."""
+    from gm_rl.checkpoint import load_checkpoint
+    from gm_rl.config import apply_overrides, config_from_dict
+
+    state = load_checkpoint(checkpoint)
+    cfg = apply_overrides(config_from_dict(state["config"]), list(overrides))
+    policy = make_policy(cfg)
+    policy.load_state_dict(state["policy"])
+    return policy.eval(), cfg, state
+
+
 def find_module(policy: TensorDictSequential, cls):
     """The first module of type ``cls`` in ``policy``."""
     for module in policy.module:

@@ -35,19 +35,13 @@ def main(argv=None):
     args = parse_args(argv)
     import torch
 
-    from gm_rl.checkpoint import load_checkpoint
-    from gm_rl.config import apply_overrides, config_from_dict
     from gm_rl.evaluation import eval_env_factory, evaluate
-    from gm_rl.policy import make_policy
+    from gm_rl.policy import load_policy
 
-    state = load_checkpoint(args.checkpoint)
-    cfg = apply_overrides(config_from_dict(state["config"]), args.overrides)
+    policy, cfg, state = load_policy(args.checkpoint, args.overrides)
     trained = state.get("args", {})
     cameras = args.cameras or trained.get("cameras", "three_view")
     size = args.image_size or trained.get("image_size", 64)
-    policy = make_policy(cfg)
-    policy.load_state_dict(state["policy"])
-    policy.eval()
     torch.manual_seed(args.seed)
     factory = eval_env_factory(args.env_id, cfg, num_subtasks=args.num_subtasks, cameras=cameras, image_size=size,
                                seed=args.seed, steps_per_subtask=args.steps_per_subtask)

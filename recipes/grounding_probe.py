@@ -94,12 +94,13 @@ def probe(policy, envs, seeds) -> dict:
 
 def main(argv=None):
     args = parse_args(argv)
-    from gm_rl.data.dagger import load_policy
+    from gm_rl.policy import load_policy
     from gm_rl.envs import make_env, make_expert
 
     from gm_rl.data.demos import schedule
 
-    policy, cfg, trained = load_policy(args.checkpoint)
+    policy, cfg, state = load_policy(args.checkpoint)
+    trained = state.get("args", {})
     demo_ks = [int(k) for k in str(trained.get("demo_subtasks", args.num_subtasks)).split(",")]
     built = {}
 

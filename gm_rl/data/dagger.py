@@ -25,21 +25,10 @@ from tensordict import TensorDictBase
 _LEARNERS: dict = {}  # checkpoint path -> policy, per process: building one costs seconds
 
 
-def load_policy(checkpoint: str, overrides=()):
-    """(policy in eval mode, config, the training run's args) of a BC checkpoint (sha256 checked)."""
-    from gm_rl.checkpoint import load_checkpoint
-    from gm_rl.config import apply_overrides, config_from_dict
-    from gm_rl.policy import make_policy
-
-    state = load_checkpoint(checkpoint)
-    cfg = apply_overrides(config_from_dict(state["config"]), list(overrides))
-    policy = make_policy(cfg)
-    policy.load_state_dict(state["policy"])
-    return policy.eval(), cfg, state.get("args", {})
-
-
 def _learner(checkpoint: str):
     if checkpoint not in _LEARNERS:
+        from gm_rl.policy import load_policy
+
         _LEARNERS[checkpoint] = load_policy(checkpoint)[0]
     return _LEARNERS[checkpoint]
 
@@ -89,7 +78,10 @@ def collect_dagger(out, env_id: str, checkpoint: str, episodes: int, *, beta: fl
     was trained on. Returns ``collect_demos``' summary."""
     from gm_rl.data.demos import collect_demos
 
-    _, cfg, trained = load_policy(checkpoint)
+    from gm_rl.policy import load_policy
+
+    _, cfg, state = load_policy(checkpoint)
+    trained = state.get("args", {})
     cameras = cameras or trained.get("cameras", "three_view")
     image_size = image_size or trained.get("image_size", 64)
     factory = functools.partial(mixture_policy, checkpoint=str(checkpoint), beta=beta)
