@@ -31,6 +31,7 @@ from tqdm import tqdm
 from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
 from gm_rl.memory.ops import where_batch
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
+from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
 from gm_rl.modules.backbone import Backbone
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
@@ -108,7 +109,7 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
-LOSS_TERMS = ("action", "complete", "update", "temporal", "target")
+LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior")
 
 
 def _distributed() -> bool:
@@ -137,6 +138,8 @@ class SequenceBC:
         self.completion = find_module(policy, CompletionHead)
         heads = [m for m in policy.module if isinstance(m, (TargetPointer, TargetHead))]  # (make_policy picks one)
         self.target = heads[0] if heads else None
+        priors = [m for m in policy.module if isinstance(m, PointerActionPrior)]
+        self.prior = priors[0] if priors else None
         self.params = [p for p in policy.parameters() if p.requires_grad]
 
     def _in_policy_order(self, *modules):
@@ -147,7 +150,8 @@ class SequenceBC:
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
         td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
         for module in self._in_policy_order(
-                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion, self.target):
+                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion, self.target,
+                self.prior):
             td = module(td)
         return td
 
@@ -177,9 +181,12 @@ class SequenceBC:
         """(numerator, denominator) of the action and completion losses of one step [B]."""
         mask = td.get("mask")
         chunk_mask = td.get("chunk_mask") & mask.unsqueeze(-1)
+        prior = td.get(PRIOR) if self.prior is not None else None
         return {
             "action": self.head.loss(td.get(("policy", "context")), td.get("action_chunk"), chunk_mask,
-                                     noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True),
+                                     noise=td.get("diffusion_noise", None), k=td.get("diffusion_k", None), parts=True,
+                                     prior=prior),
+            "prior": self._prior_parts(td, prior, mask),
             "complete": CompletionHead.loss(td.get(("policy", "completion_logit")), td.get(("task", "subtask_done")),
                                             mask, parts=True),
             "target": self._target_parts(td, mask),
@@ -195,6 +202,13 @@ class SequenceBC:
                                 td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True)
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
+    def _prior_parts(self, td: TensorDictBase, prior, mask: torch.Tensor):
+        """The action prior's (numerator, denominator) on the expert's next action; (0, 0) without one."""
+        if prior is None:
+            zero = torch.zeros((), device=self.device)
+            return zero, zero
+        return prior_loss(prior, td.get(("policy", "prior_position")), td.get("action_chunk")[:, 0], mask, parts=True)
+
     def _reduce(self, parts: dict) -> dict:
         """{term: (numerator, denominator)} -> {term: numerator / denominator summed over ranks}."""
         den = torch.stack([parts[k][1].detach().float() for k in LOSS_TERMS])
@@ -203,11 +217,12 @@ class SequenceBC:
         return {k: parts[k][0] / den[i].clamp(min=1.0).to(parts[k][0].dtype) for i, k in enumerate(LOSS_TERMS)}
 
     def weighted(self, losses: dict):
-        """The paper's total L from its four terms, plus lambda_target L_target (tensors or floats)."""
+        """The paper's total L from its four terms, plus lambda_target L_target and lambda_prior L_prior
+        (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"]
-                + p.lambda_target * losses["target"])
+                + p.lambda_target * losses["target"] + p.lambda_prior * losses["prior"])
 
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank

@@ -115,6 +115,8 @@ class PolicyConfig:
     lambda_target: float = 1.0  # beyond the paper: L_target, the grounding auxiliary (0: no head)
     target_head: str = "pointer"  # "pointer": TargetPointer over object tokens | "mlp": TargetHead on the context
     # (memory_type="token2d" has no object tokens: it always gets the "mlp" head)
+    action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
+    lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones
 
 
@@ -161,6 +163,7 @@ CHOICES = {
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),
+    "policy.action_prior": ("none", "pointer"),
 }
 _SECTION_CLASS = {"memory": "MemoryConfig", "uma": "UMAConfig", "policy": "PolicyConfig"}
 
@@ -195,7 +198,8 @@ def as_dict(cfg) -> dict:
     return cfg
 
 
-LEGACY = {("memory", "tcp_relative"): False, ("policy", "lambda_target"): 0.0, ("policy", "target_head"): "mlp"}
+LEGACY = {("memory", "tcp_relative"): False, ("policy", "lambda_target"): 0.0, ("policy", "target_head"): "mlp",
+          ("policy", "action_prior"): "none"}
 """Fields added after checkpoints were already written, with the value that reproduces a stored config
 that lacks them: it was trained before the field existed (e.g. without the TargetHead)."""
 

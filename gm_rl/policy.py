@@ -10,7 +10,8 @@ Order (each a TensorDictModule reading and writing named keys):
     VisualTokenizer                    obs -> ("policy","z_2d")
     ProprioEncoder                     ("obs","proprio") -> ("policy","z_s")
     Backbone                           [Z_mem; Z_2D; Z_L; Z_S] -> ("policy","context")
-    DiffusionActionHead                context -> ("policy","action_chunk"), "action"
+    [PointerActionPrior]               context + pointer offsets -> ("policy","action_prior")  (action_prior="pointer")
+    DiffusionActionHead                context [+ prior] -> ("policy","action_chunk"), "action"
     CompletionHead                     context -> ("policy","completion_logit")
     [TargetHead]                       context -> ("policy","target_offset")  (lambda_target > 0: training auxiliary)
     (or [TargetPointer] before the Backbone: object tokens -> ("policy","target_offset"|"z_target"), target_head="pointer")
@@ -39,6 +40,7 @@ from tensordict.nn import TensorDictSequential
 
 from gm_rl.config import Config, check_variants
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
+from gm_rl.modules.action_prior import PRIOR, PointerActionPrior
 from gm_rl.modules.backbone import Backbone, CausalTransformer
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
@@ -104,13 +106,19 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         raise ValueError(f"PolicyConfig.target_head must be 'mlp' or 'pointer', got {p.target_head!r}")
     # the pointer chooses among Gaussian object tokens; a 2D token memory has none, so it gets the MLP head
     pointer = p.lambda_target > 0 and p.target_head == "pointer" and not token2d
+    prior = p.action_prior == "pointer"
+    if prior and not pointer:
+        raise ValueError("PolicyConfig.action_prior='pointer' builds on the TargetPointer's offsets: it needs "
+                         f"target_head='pointer', lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, "
+                         f"{p.lambda_target}, {p.memory_type!r})")
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
+    ] + ([PointerActionPrior(d, action_dim=p.action_dim)] if prior else []) + [
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
-                            p.diffusion_prediction, p.noise_samples),
+                            p.diffusion_prediction, p.noise_samples, prior_key=PRIOR if prior else None),
         CompletionHead(d),
     ] + ([TargetHead(d)] if p.lambda_target > 0 and not pointer else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),

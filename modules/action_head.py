@@ -7,7 +7,8 @@ several times faster than noise prediction in our tests) or the noise (``"epsilo
 sampled with DDIM (``diffusers.DDIMScheduler``, 10 steps). Actions are in ``pd_ee_delta_pose`` units
 ([-1, 1]), so samples are clipped to that box.
 
-Keys: reads ``("policy","context")`` [B,d]; ``DiffusionActionHead`` writes ``("policy","action_chunk")``
+Keys: reads ``("policy","context")`` [B,d] (and, with ``prior_key``, a prior action [B,A]: it then
+denoises the residual chunk and adds the prior back); ``DiffusionActionHead`` writes ``("policy","action_chunk")``
 [B,H,A] and ``action`` [B,A] (the chunk's first step: receding-horizon control); ``CompletionHead``
 writes ``("policy","completion_logit")`` [B,1] (sub-task completion, trained with BCE).
 """
@@ -53,12 +54,16 @@ class DenoiseNet(nn.Module):
 
 
 class DiffusionActionHead(TensorDictModuleBase):
-    in_keys = [("policy", "context")]
     out_keys = [("policy", "action_chunk"), "action"]
 
     def __init__(self, dim: int, horizon: int, action_dim: int = 7, hidden: int = 256,
-                 train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample", noise_samples: int = 1):
+                 train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample", noise_samples: int = 1,
+                 prior_key=None):
         super().__init__()
+        # prior_key (e.g. ("policy","action_prior") [B,A]): the head denoises the residual chunk
+        # a_{t:t+H} - prior, which spans [-2, 2] (gm_rl.modules.action_prior)
+        self.prior_key = prior_key
+        self.in_keys = [("policy", "context")] + ([prior_key] if prior_key is not None else [])
         from diffusers import DDIMScheduler, DDPMScheduler
 
         if prediction not in ("sample", "epsilon"):
@@ -67,19 +72,23 @@ class DiffusionActionHead(TensorDictModuleBase):
         self.noise_samples = noise_samples
         self.net = DenoiseNet(horizon * action_dim, dim, hidden)
         kwargs = dict(num_train_timesteps=train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
-                      prediction_type=prediction)
+                      clip_sample_range=1.0 if prior_key is None else 2.0, prediction_type=prediction)
         self.train_scheduler = DDPMScheduler(**kwargs)
         self.sample_scheduler = DDIMScheduler(**kwargs)
         self.sample_scheduler.set_timesteps(inference_steps)
         self.generator = None  # a torch.Generator makes sampling reproducible
 
     def loss(self, context: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, *,
-             noise: torch.Tensor | None = None, k: torch.Tensor | None = None, parts: bool = False):
+             noise: torch.Tensor | None = None, k: torch.Tensor | None = None, parts: bool = False,
+             prior: torch.Tensor | None = None):
         """DDPM loss (on the clean chunk or the noise, ``prediction``). context [B,d]; target chunk [B,H,A]
-        in [-1,1]; mask [B,H] (False: padding). ``noise`` [B,n,H*A] and diffusion steps ``k`` [B,n] (n =
+        in [-1,1]; mask [B,H] (False: padding); prior [B,A] (with ``prior_key``: the loss is on the
+        residual target - prior, the prior detached: it has its own loss). ``noise`` [B,n,H*A] and diffusion steps ``k`` [B,n] (n =
         ``noise_samples``) may be given (``draw_noise``) so the loss of a sample does not depend on
         which batch or rank it is in; drawn here otherwise. ``parts``: (numerator, denominator)."""
         b, n = context.shape[0], self.noise_samples
+        if prior is not None:
+            target = target - prior.detach().unsqueeze(1)
         if noise is None:
             noise, k = self.draw_noise(b)
         if n > 1:  # several noise draws per context: a cheap, lower-variance gradient
@@ -102,17 +111,21 @@ class DiffusionActionHead(TensorDictModuleBase):
         return noise, k
 
     @torch.no_grad()
-    def sample(self, context: torch.Tensor) -> torch.Tensor:
-        """DDIM sampling: context [B,d] -> action chunk [B,H,A] in [-1,1]."""
+    def sample(self, context: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """DDIM sampling: context [B,d] (and prior [B,A]) -> action chunk [B,H,A] in [-1,1]."""
         b = context.shape[0]
         x = torch.randn(b, self.horizon * self.action_dim, generator=self.generator, device=context.device)
         for k in self.sample_scheduler.timesteps:
             out = self.net(x, k.expand(b).to(context.device), context)
             x = self.sample_scheduler.step(out, k, x).prev_sample
-        return x.clamp(-1.0, 1.0).reshape(b, self.horizon, self.action_dim)
+        x = x.reshape(b, self.horizon, self.action_dim)
+        if prior is not None:
+            x = x + prior.unsqueeze(1)
+        return x.clamp(-1.0, 1.0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        chunk = self.sample(tensordict.get(("policy", "context")))
+        prior = tensordict.get(self.prior_key) if self.prior_key is not None else None
+        chunk = self.sample(tensordict.get(("policy", "context")), prior)
         tensordict.set(("policy", "action_chunk"), chunk)
         tensordict.set("action", chunk[:, 0])
         return tensordict

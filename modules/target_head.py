@@ -30,6 +30,13 @@ UNIT = 0.1  # metres per unit: one pd_ee_delta_pose position step
 CLIP = 5.0  # units: labels beyond 0.5 m are clipped (far targets only need a direction)
 
 
+def fourier(offset: torch.Tensor, bands: int = 4) -> torch.Tensor:
+    """Offsets [B,n] in 0.1 m units -> [B, n*(2*bands+1)]: the value / CLIP and its sin, cos at octaves."""
+    scales = 2.0 ** torch.arange(bands, device=offset.device, dtype=offset.dtype) * (torch.pi / (2 * CLIP))
+    angles = offset.unsqueeze(-1) * scales
+    return torch.cat([offset.unsqueeze(-1) / CLIP, angles.sin(), angles.cos()], -1).flatten(-2)
+
+
 def target_offsets(target_pose: torch.Tensor, goal_pos: torch.Tensor, tcp_pos: torch.Tensor) -> torch.Tensor:
     """Regression labels: target_pose [...,7|3], goal_pos [...,3], tcp_pos [...,3] metres, world
     frame -> [..., 6] (object - TCP, goal - TCP) / 0.1 m, clipped to +-5."""
@@ -141,9 +148,7 @@ class TargetPointer(TensorDictModuleBase):
         attention = logits.softmax(-1)
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
         offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
-        bands = torch.arange(4, device=offset.device, dtype=offset.dtype)
-        angles = offset.unsqueeze(-1) * (2.0 ** bands) * (torch.pi / (2 * CLIP))
-        features = torch.cat([offset.unsqueeze(-1) / CLIP, angles.sin(), angles.cos()], -1).reshape(b, -1)
+        features = fourier(offset)
         tensordict.set(("policy", "target_offset"), offset)
         tensordict.set(("policy", "target_attention"), attention)
         tensordict.set(("policy", "z_target"), self.embed(features).unsqueeze(1))

@@ -216,8 +216,13 @@ def main(argv=None):
     ckpt_path = str(run / "checkpoint.pt")
     history, start_iter = [], 0
     if args.init_from and not os.path.exists(ckpt_path):
-        policy.load_state_dict(load_checkpoint(args.init_from, map_location=device)["policy"])
-        print(f"initialised from {args.init_from}")
+        # modules the checkpoint predates (e.g. an action prior added to a trained policy) keep their init
+        missing, unexpected = policy.load_state_dict(load_checkpoint(args.init_from, map_location=device)["policy"],
+                                                     strict=False)
+        if unexpected:
+            raise ValueError(f"{args.init_from} holds weights this policy has no place for: {unexpected[:5]}")
+        new = sorted({k.split(".")[1] for k in missing})
+        print(f"initialised from {args.init_from}" + (f" (new, not loaded: modules {new})" if missing else ""))
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)
         changed = config_changes(state.get("config", {}), as_dict(cfg))

@@ -55,7 +55,7 @@ with torch.no_grad():
             td.set("memory", empty_memory(cfg.memory.spec(), 1))
             td.set("step_count", step)
             td.set("write_memory", torch.zeros(1, 1, dtype=torch.bool))
-            sampled = head.sample(trainer.forward_step(td).get(("policy", "context")))[:, 0]
+            sampled = head(trainer.forward_step(td)).get("action")
             cached_err.append((sampled - episode["action"][t:t + 1]).abs())
             raw = episode[t:t + 1].clone(False)
             raw.set("memory", empty_memory(cfg.memory.spec(), 1))

@@ -1,0 +1,85 @@
+"""The pointer-parameterised action prior and the diffusion head's residual mode."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gm_rl.modules.action_head import DiffusionActionHead
+from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
+
+
+def _td(offset, dim=16, b=None):
+    b = offset.shape[0]
+    return TensorDict({("policy", "context"): torch.randn(b, dim), ("policy", "target_offset"): offset}, [b])
+
+
+def test_prior_starts_by_heading_for_the_object_and_saturates_like_the_expert():
+    prior = PointerActionPrior(16)
+    offset = torch.tensor([[0.3, -2.0, 0.05, 1.0, 1.0, 1.0]])  # object 3 cm ahead, 20 cm right
+    out = prior(_td(offset))
+    torch.testing.assert_close(out[PRIOR][0, :3], torch.tensor([0.3, -1.0, 0.05]))  # clamp(o_obj)
+    torch.testing.assert_close(out["policy", "prior_position"][0], offset[0, :3])
+    assert out[PRIOR].shape == (1, 7)
+
+
+def test_prior_loss_rewards_the_expert_action_and_pushes_back_a_wrong_saturation():
+    target = torch.tensor([[1.0, 0.0, -0.5, 0, 0, 0, 1.0]])
+    good = target.clone()
+    assert prior_loss(good, good[:, :3], target) == 0
+    # pre-clamp -3 on an axis whose label is +1: the clamp passes no gradient, the excess term does
+    position = torch.tensor([[-3.0, 0.0, -0.5]], requires_grad=True)
+    action = torch.cat([position.clamp(-1, 1), target[:, 3:]], -1)
+    prior_loss(action, position, target).backward()
+    assert position.grad[0, 0] < 0  # descending the loss raises it towards +1
+    # far on the right side: saturating is right, no pull back
+    position = torch.tensor([[3.0, 0.0, -0.5]], requires_grad=True)
+    action = torch.cat([position.clamp(-1, 1), target[:, 3:]], -1)
+    loss = prior_loss(action, position, target)
+    loss.backward()
+    assert loss == 0 and position.grad[0, 0] == 0
+
+
+def test_prior_learns_a_waypoint_above_the_object():
+    """The expert's approach: clamp(o_obj + 1 unit up) — the form the prior can represent exactly."""
+    torch.manual_seed(0)
+    prior = PointerActionPrior(8)
+    opt = torch.optim.Adam(prior.parameters(), lr=3e-3)
+    for _ in range(300):
+        offset = torch.randn(64, 6) * 2
+        target = torch.zeros(64, 7)
+        target[:, :3] = (offset[:, :3] + torch.tensor([0, 0, 1.0])).clamp(-1, 1)
+        out = prior(_td(offset, dim=8))
+        loss = prior_loss(out[PRIOR], out["policy", "prior_position"], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss < 0.01
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_diffusion_head_residual_mode_adds_the_prior_back(with_prior):
+    torch.manual_seed(0)
+    head = DiffusionActionHead(8, horizon=2, action_dim=7, hidden=32, prior_key=PRIOR if with_prior else None)
+    td = TensorDict({("policy", "context"): torch.randn(3, 8), PRIOR: torch.full((3, 7), 0.9)}, [3])
+    assert (PRIOR in head.in_keys) == with_prior
+    head(td)
+    chunk = td["policy", "action_chunk"]
+    assert chunk.shape == (3, 2, 7) and chunk.abs().max() <= 1.0
+    if with_prior:  # an untrained residual of about +-1 around 0.9, clamped at 1
+        assert chunk.mean() > 0.3
+    # the loss is on the residual: a target equal to the prior is a zero residual
+    target = td[PRIOR].unsqueeze(1).expand(3, 2, 7)
+    loss = head.loss(td["policy", "context"], target, prior=td[PRIOR] if with_prior else None)
+    assert torch.isfinite(loss)
+
+
+def test_make_policy_inserts_the_prior_only_with_the_pointer():
+    from gm_rl.config import get_config
+    from gm_rl.policy import make_policy
+
+    policy = make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer"}))
+    names = [type(m).__name__ for m in policy.module]
+    assert names.index("TargetPointer") < names.index("PointerActionPrior") < names.index("DiffusionActionHead")
+    with pytest.raises(ValueError, match="action_prior='pointer'"):
+        make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.target_head": "mlp"}))
+    with pytest.raises(ValueError, match="action_prior"):
+        make_policy(get_config("tiny").replace(**{"policy.action_prior": "waypoint"}))
