@@ -28,7 +28,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
+from gm_rl.losses import insertion_labels, insertion_loss, moved_bodies, static_bodies, temporal_loss, update_loss
 from gm_rl.memory.ops import where_batch
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
@@ -109,7 +109,8 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
-LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior")
+LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior", "insert")
+MEMORY_TERMS = ("update", "temporal", "insert")  # terms that need a written memory (zero in single steps)
 
 
 def _distributed() -> bool:
@@ -170,11 +171,14 @@ class SequenceBC:
             # L_update and L_temporal supervise Gaussian positions against the labels that follow each
             # Gaussian (("memory","label", ...)); a 2D token bank has neither positions nor labels
             zero = torch.zeros((), device=self.device)
-            parts["update"] = parts["temporal"] = (zero, zero)
+            parts.update({k: (zero, zero) for k in MEMORY_TERMS})
             return self._reduce(parts), new_memory
         pose = td.get(("privileged", "object_pose"))
         parts["update"] = update_loss(written, pose, td.get("moved"), p.relevance_weight, parts=True)
         parts["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before), parts=True)
+        labels = insertion_labels(td.get(("live", "group")), td.get(("live", "label", "body_id")),
+                                  td.get(("objects", "centroid")), td.get(("objects", "mask")), old_memory)
+        parts["insert"] = insertion_loss(td.get(("uma", "p_new")), *labels, parts=True)
         return self._reduce(parts), new_memory
 
     def _head_parts(self, td: TensorDictBase) -> dict:
@@ -217,12 +221,13 @@ class SequenceBC:
         return {k: parts[k][0] / den[i].clamp(min=1.0).to(parts[k][0].dtype) for i, k in enumerate(LOSS_TERMS)}
 
     def weighted(self, losses: dict):
-        """The paper's total L from its four terms, plus lambda_target L_target and lambda_prior L_prior
-        (tensors or floats)."""
+        """The paper's total L from its four terms, plus lambda_target L_target, lambda_prior L_prior
+        and lambda_insert L_insert (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"]
-                + p.lambda_target * losses["target"] + p.lambda_prior * losses["prior"])
+                + p.lambda_target * losses["target"] + p.lambda_prior * losses["prior"]
+                + p.lambda_insert * losses["insert"])
 
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank
@@ -276,7 +281,7 @@ class SequenceBC:
         td.set("write_memory", torch.zeros(b, 1, dtype=torch.bool, device=self.device))  # nothing reads a write
         td = self.forward_step(td)
         zero = torch.zeros((), device=self.device)
-        losses = self._reduce({**self._head_parts(td), "update": (zero, zero), "temporal": (zero, zero)})
+        losses = self._reduce({**self._head_parts(td), **{k: (zero, zero) for k in MEMORY_TERMS}})
         self._optimize(self.weighted(losses))
         totals = torch.stack([losses[k].detach().float() for k in LOSS_TERMS])
         if self.world > 1:

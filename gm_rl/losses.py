@@ -56,6 +56,41 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
     return weighted_mean(err, same & static, parts)
 
 
+def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, centroid: torch.Tensor, obs_mask: torch.Tensor,
+                     memory: TensorDictBase, radius: float = 0.05):
+    """Which observation tokens the write should insert: those whose body the memory does not hold
+    near where it is seen now.
+
+    group [B,M] live Gaussians' token (-1: dropped); body_id [B,M] their body (-1 robot, 0 background,
+    k object k); centroid [B,N_o,3] metres world; obs_mask [B,N_o]; memory [B] with labels ->
+    (label [B,N_o] float, weight [B,N_o] bool). A token is new (1) when no valid memory slot of its
+    majority body lies within ``radius`` of its centroid by that body's memory centroid (a moved
+    object is new where it now is; its stale copy is for existence to prune). Robot tokens carry no
+    label (the arm moves every step: its memory copy is always stale).
+    """
+    n, shifted = centroid.shape[1], body_id + 1  # 0 robot, 1 background, k+1 object k
+    nb = int(max(shifted.max(), memory.get(("label", "body_id")).max() + 1)) + 1
+    counts = torch.zeros(*group.shape[:1], n, nb, device=group.device)
+    index = (group.clamp(min=0) * nb + shifted.clamp(min=0)).to(torch.int64)
+    counts.view(group.shape[0], -1).scatter_add_(1, index, (group >= 0).to(counts.dtype))
+    token_body = counts.argmax(-1) - 1  # [B,N_o]
+    mem_body, valid = memory.get(("label", "body_id")), memory.get("valid")
+    one = torch.nn.functional.one_hot((mem_body + 1).clamp(min=0), nb).to(counts.dtype) * valid.unsqueeze(-1)  # [B,N,nb]
+    size = one.sum(1)  # [B,nb]
+    mem_centroid = (one.transpose(1, 2) @ memory.get("mean").to(counts.dtype)) / size.clamp(min=1).unsqueeze(-1)
+    held = size.gather(1, token_body + 1) > 0  # [B,N_o]
+    where = mem_centroid.gather(1, (token_body + 1).unsqueeze(-1).expand(-1, -1, 3))
+    near = (where - centroid.to(where.dtype)).norm(dim=-1) < radius
+    label = (~(held & near)).to(centroid.dtype)
+    return label, obs_mask.bool() & (token_body >= 0)
+
+
+def insertion_loss(p_new: torch.Tensor, label: torch.Tensor, weight: torch.Tensor, parts: bool = False):
+    """BCE of the insertion probabilities p_new [B,N_o] against ``insertion_labels``."""
+    err = torch.nn.functional.binary_cross_entropy(p_new.clamp(1e-5, 1 - 1e-5), label.to(p_new.dtype), reduction="none")
+    return weighted_mean(err, weight, parts)
+
+
 def moved_bodies(object_pose: torch.Tensor, threshold: float = 0.02) -> torch.Tensor:
     """Which bodies move in an episode: object_pose [T,K,7] -> bool [K] (max displacement > threshold m)."""
     disp = (object_pose[..., :3] - object_pose[:1, :, :3]).norm(dim=-1)

@@ -10,7 +10,8 @@ import csv
 import os
 from pathlib import Path
 
-LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target")
+LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target", "prior", "insert")
+# (histories from before a term existed lack it: it plots and prints as nan)
 
 
 def write_csv(path, rows: list) -> None:
@@ -55,7 +56,7 @@ def plot_learning_curves(history: list, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(LOSS_KEYS), figsize=(3.2 * len(LOSS_KEYS), 2.8))
     its = [r["iteration"] for r in history]
     for ax, key in zip(axes, LOSS_KEYS):
-        ax.plot(its, [r[key] for r in history], lw=0.8)
+        ax.plot(its, [r.get(key, float("nan")) for r in history], lw=0.8)
         ax.set_title(key)
         ax.set_xlabel("iteration")
         ax.set_yscale("log")
@@ -141,7 +142,7 @@ def write_report(run: Path, args, cfg, history: list, results: dict, train_minut
         lines.append(f"| {task} | {k} | {100 * out['success_rate']:.0f}% | {len(out['episodes'])} |")
     if history:
         last = history[-1]
-        lines += ["", "Final losses: " + ", ".join(f"{k} {last[k]:.4f}" for k in LOSS_KEYS), ""]
+        lines += ["", "Final losses: " + ", ".join(f"{k} {last.get(k, float('nan')):.4f}" for k in LOSS_KEYS), ""]
     lines += [f"![{p.stem}]({p.name})" for p in plots]
     path = run / "report.md"
     path.write_text("\n".join(lines) + "\n")

@@ -35,6 +35,20 @@ from gm_rl.modules.target_head import fourier
 
 
 PRIOR = ("policy", "action_prior")
+FINE = 14  # width of fine_features
+
+
+def fine_features(offset: torch.Tensor) -> torch.Tensor:
+    """Centimetre-scale features of the offsets [B,6] (0.1 m units) -> [B,14].
+
+    The expert's phase switches at 0.8-3 cm (aligned above the object; the held object within
+    reach of its goal), far finer than ``fourier``'s shortest period (25 cm). These saturate at a
+    few cm: tanh(2 o) and tanh(8 o) of the object offset and of goal - object (where the held
+    object still has to go), and the xy distances of both, in cm, squashed."""
+    obj, rel = offset[:, :3], offset[:, 3:] - offset[:, :3]
+    parts = [torch.tanh(x * s) for x in (obj, rel) for s in (2.0, 8.0)]
+    dist = torch.stack([obj[:, :2].norm(dim=-1), rel[:, :2].norm(dim=-1)], -1)
+    return torch.cat(parts + [torch.tanh(dist * 5.0)], -1)
 
 
 class PointerActionPrior(TensorDictModuleBase):
@@ -46,7 +60,7 @@ class PointerActionPrior(TensorDictModuleBase):
         if action_dim < 4:
             raise ValueError(f"PointerActionPrior needs a position action in the first 3 dims, got action_dim={action_dim}")
         self.action_dim = action_dim
-        self.net = nn.Sequential(nn.Linear(dim + 6 * 9, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+        self.net = nn.Sequential(nn.Linear(dim + 6 * 9 + FINE, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 9 + action_dim - 3))
         # start as "head for the object" (a = 1, b = c = 0): the most common phase, and a prior that moves
         nn.init.zeros_(self.net[-1].weight)
@@ -56,7 +70,8 @@ class PointerActionPrior(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         context, offset = tensordict.get(("policy", "context")), tensordict.get(("policy", "target_offset"))
-        out = self.net(torch.cat([context, fourier(offset.to(context.dtype))], -1))
+        offset = offset.to(context.dtype)
+        out = self.net(torch.cat([context, fourier(offset), fine_features(offset)], -1))
         a, b, c, rest = out[:, :3], out[:, 3:6], out[:, 6:9], out[:, 9:]
         position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
         tensordict.set(("policy", "prior_position"), position)

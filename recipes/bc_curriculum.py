@@ -156,7 +156,7 @@ def main(argv=None):
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict
     from gm_rl.data import DemoDataset, collect_demos
-    from gm_rl.policy import make_policy
+    from gm_rl.policy import init_from_checkpoint, make_policy
     from gm_rl import report as reporting
 
     rank, world, device = init_distributed(args.device)
@@ -217,12 +217,8 @@ def main(argv=None):
     history, start_iter = [], 0
     if args.init_from and not os.path.exists(ckpt_path):
         # modules the checkpoint predates (e.g. an action prior added to a trained policy) keep their init
-        missing, unexpected = policy.load_state_dict(load_checkpoint(args.init_from, map_location=device)["policy"],
-                                                     strict=False)
-        if unexpected:
-            raise ValueError(f"{args.init_from} holds weights this policy has no place for: {unexpected[:5]}")
-        new = sorted({k.split(".")[1] for k in missing})
-        print(f"initialised from {args.init_from}" + (f" (new, not loaded: modules {new})" if missing else ""))
+        fresh = init_from_checkpoint(policy, args.init_from, map_location=device)
+        print(f"initialised from {args.init_from}" + (f" (new modules, not loaded: {fresh})" if fresh else ""))
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)
         changed = config_changes(state.get("config", {}), as_dict(cfg))

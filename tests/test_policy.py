@@ -145,6 +145,26 @@ def test_update_and_temporal_losses():
     assert moved_bodies(torch.cat([pose, pose + 0.1])).tolist() == [True]
 
 
+def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
+    from gm_rl.losses import insertion_labels, insertion_loss
+
+    spec = get_config("tiny").memory.spec()
+    mem = empty_memory(spec.__class__(capacity=4, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = torch.tensor([[True, True, True, False]])
+    mem["label", "body_id"] = torch.tensor([[1, 1, 0, 2]])  # body 1 at x = 0.2, the background; slot 3 free
+    mem["mean"] = torch.tensor([[[0.2, 0.0, 0.05], [0.21, 0.0, 0.05], [0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]])
+    # tokens: body 1 where the memory has it, body 1 moved 20 cm, body 2 (only a free slot holds it), robot, padding
+    group = torch.tensor([[0, 0, 1, 2, 2, 3, -1]])
+    body = torch.tensor([[1, 1, 1, 2, 2, -1, 0]])
+    centroid = torch.tensor([[[0.2, 0, 0.05], [0.4, 0, 0.05], [0.5, 0, 0], [0.1, 0.1, 0.3], [0, 0, 0]]])
+    obs_mask = torch.tensor([[True, True, True, True, False]])
+    label, weight = insertion_labels(group, body, centroid, obs_mask, mem)
+    assert label[0, :3].tolist() == [0.0, 1.0, 1.0]
+    assert weight[0].tolist() == [True, True, True, False, False]  # the robot and padding carry no label
+    right = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.5]])
+    assert insertion_loss(right, label, weight) < insertion_loss(1 - right, label, weight)
+
+
 def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):
     torch.manual_seed(0)
     policy = make_policy(cfg)
