@@ -116,6 +116,7 @@ class PolicyConfig:
     target_head: str = "pointer"  # "pointer": TargetPointer over object tokens | "mlp": TargetHead on the context
     # (memory_type="token2d" has no object tokens: it always gets the "mlp" head)
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
+    residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones

@@ -118,7 +118,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([PointerActionPrior(d, action_dim=p.action_dim)] if prior else []) + [
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
-                            p.diffusion_prediction, p.noise_samples, prior_key=PRIOR if prior else None),
+                            p.diffusion_prediction, p.noise_samples, prior_key=PRIOR if prior else None,
+                            sample_residual=p.residual),
         CompletionHead(d),
     ] + ([TargetHead(d)] if p.lambda_target > 0 and not pointer else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),

@@ -58,11 +58,11 @@ class DiffusionActionHead(TensorDictModuleBase):
 
     def __init__(self, dim: int, horizon: int, action_dim: int = 7, hidden: int = 256,
                  train_steps: int = 100, inference_steps: int = 10, prediction: str = "sample", noise_samples: int = 1,
-                 prior_key=None):
+                 prior_key=None, sample_residual: bool = True):
         super().__init__()
         # prior_key (e.g. ("policy","action_prior") [B,A]): the head denoises the residual chunk
         # a_{t:t+H} - prior, which spans [-2, 2] (gm_rl.modules.action_prior)
-        self.prior_key = prior_key
+        self.prior_key, self.sample_residual = prior_key, sample_residual  # False: act with the prior alone
         self.in_keys = [("policy", "context")] + ([prior_key] if prior_key is not None else [])
         from diffusers import DDIMScheduler, DDPMScheduler
 
@@ -114,6 +114,8 @@ class DiffusionActionHead(TensorDictModuleBase):
     def sample(self, context: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
         """DDIM sampling: context [B,d] (and prior [B,A]) -> action chunk [B,H,A] in [-1,1]."""
         b = context.shape[0]
+        if prior is not None and not self.sample_residual:
+            return prior.unsqueeze(1).expand(b, self.horizon, self.action_dim).clamp(-1.0, 1.0)
         x = torch.randn(b, self.horizon * self.action_dim, generator=self.generator, device=context.device)
         for k in self.sample_scheduler.timesteps:
             out = self.net(x, k.expand(b).to(context.device), context)

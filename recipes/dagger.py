@@ -12,7 +12,8 @@ Round r, top to bottom (each part resumable; a finished part is never redone):
 (2) train ``recipes/bc_curriculum.py`` run ``<run-name>_r<r>`` from the round's policy on the
     demonstrations plus every round collected so far (DAgger's aggregation);
 (3) after the last round, that recipe evaluates the final policy (``--eval-episodes``).
-Everything the training recipe takes passes through after ``--`` (e.g. ``-- --set policy.memory=False``).
+Everything the training recipe takes passes through after ``--`` (e.g. ``-- --set policy.memory=False``);
+its ``--set`` overrides also apply to the learner in the rollouts.
 """
 from __future__ import annotations
 
@@ -57,6 +58,12 @@ def parse_args(argv=None):
     return Args(**vars(p.parse_args(argv))), passthrough
 
 
+def learner_overrides(passthrough: list) -> list:
+    """The ``--set`` values among the training recipe's flags: the rollouts' learner gets them too,
+    so it acts as the policy it is trained as (e.g. ``policy.residual=False``)."""
+    return [passthrough[i + 1] for i, flag in enumerate(passthrough[:-1]) if flag == "--set"]
+
+
 def _finished(run: Path, total: int) -> bool:
     """Whether training run ``run`` has reached ``total`` iterations (its metrics.csv, written with
     each checkpoint)."""
@@ -78,7 +85,8 @@ def main(argv=None):
         root = Path(args.data_dir) / args.run_name / f"round_{r}"
         print(f"round {r}: rollouts of {policy_ckpt} with beta {beta:.3f} -> {root}")
         collect_dagger(root, args.env_id, policy_ckpt, args.episodes_per_round, beta=beta, num_subtasks=ks,
-                       seed=args.dagger_seed + 1000 * r, max_episode_steps=args.steps_per_subtask * max(ks), workers=args.workers)
+                       seed=args.dagger_seed + 1000 * r, max_episode_steps=args.steps_per_subtask * max(ks), workers=args.workers,
+                       overrides=learner_overrides(passthrough))
         rounds.append(str(root))
         run_name = f"{args.run_name}_r{r}"
         last = r == args.rounds - 1

@@ -66,6 +66,9 @@ def test_diffusion_head_residual_mode_adds_the_prior_back(with_prior):
     assert chunk.shape == (3, 2, 7) and chunk.abs().max() <= 1.0
     if with_prior:  # an untrained residual of about +-1 around 0.9, clamped at 1
         assert chunk.mean() > 0.3
+    if with_prior:  # the prior alone (policy.residual=False): deterministic
+        head.sample_residual = False
+        torch.testing.assert_close(head(td.clone())["action"], td[PRIOR])
     # the loss is on the residual: a target equal to the prior is a zero residual
     target = td[PRIOR].unsqueeze(1).expand(3, 2, 7)
     loss = head.loss(td["policy", "context"], target, prior=td[PRIOR] if with_prior else None)

@@ -25,12 +25,13 @@ from tensordict import TensorDictBase
 _LEARNERS: dict = {}  # checkpoint path -> policy, per process: building one costs seconds
 
 
-def _learner(checkpoint: str):
-    if checkpoint not in _LEARNERS:
+def _learner(checkpoint: str, overrides=()):
+    key = (checkpoint, tuple(overrides))
+    if key not in _LEARNERS:
         from gm_rl.policy import load_policy
 
-        _LEARNERS[checkpoint] = load_policy(checkpoint)[0]
-    return _LEARNERS[checkpoint]
+        _LEARNERS[key] = load_policy(checkpoint, overrides)[0]
+    return _LEARNERS[key]
 
 
 class MixturePolicy:
@@ -59,32 +60,33 @@ class MixturePolicy:
         return td
 
 
-def mixture_policy(env, seed: int, *, checkpoint: str, beta: float) -> MixturePolicy:
+def mixture_policy(env, seed: int, *, checkpoint: str, beta: float, overrides=()) -> MixturePolicy:
     """Policy factory for ``collect_demos`` (picklable through ``functools.partial``)."""
     from gm_rl.envs import make_expert
 
     torch.manual_seed(seed)  # the diffusion head's sampling noise: a rerun of seed index i is the same episode
-    return MixturePolicy(make_expert(env), _learner(checkpoint), beta, seed)
+    return MixturePolicy(make_expert(env), _learner(checkpoint, overrides), beta, seed)
 
 
 def collect_dagger(out, env_id: str, checkpoint: str, episodes: int, *, beta: float, num_subtasks, seed: int,
                    max_episode_steps: int, cameras: str | None = None, image_size: int | None = None,
-                   workers: int = 1, progress: bool = True) -> dict:
+                   workers: int = 1, progress: bool = True, overrides=()) -> dict:
     """Roll ``checkpoint``'s policy out on seed indices ``0..episodes-1`` (seeds ``seed + i``) with
     mixing rate ``beta`` and store the expert-labelled episodes in dataset ``out`` (resumable).
 
     The learner's memory is carried by the env (``memory=`` its config); ``max_episode_steps``
     bounds a lost learner's rollout; ``cameras`` and ``image_size`` default to the rig the checkpoint
-    was trained on. Returns ``collect_demos``' summary."""
+    was trained on; ``overrides``: ``--set``-style config overrides of the learner (e.g.
+    ``policy.residual=False``). Returns ``collect_demos``' summary."""
     from gm_rl.data.demos import collect_demos
 
     from gm_rl.policy import load_policy
 
-    _, cfg, state = load_policy(checkpoint)
+    _, cfg, state = load_policy(checkpoint, overrides)
     trained = state.get("args", {})
     cameras = cameras or trained.get("cameras", "three_view")
     image_size = image_size or trained.get("image_size", 64)
-    factory = functools.partial(mixture_policy, checkpoint=str(checkpoint), beta=beta)
+    factory = functools.partial(mixture_policy, checkpoint=str(checkpoint), beta=beta, overrides=tuple(overrides))
     return collect_demos(out, env_id, episodes, num_subtasks=num_subtasks, cameras=cameras, image_size=image_size,
                          workers=workers, seed=seed, only_success=False, max_episode_steps=max_episode_steps,
                          policy_factory=factory, env_kwargs={"memory": cfg}, progress=progress,
