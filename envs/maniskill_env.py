@@ -231,7 +231,9 @@ class ManiSkillEnv(EnvBase):
         env = self._env.unwrapped
         success = torch.as_tensor(info.get("success", torch.zeros(self.num_envs, dtype=torch.bool))).cpu()
         task = self._task_state(info, success)
-        self._prev_success = success.to(self.device)
+        # a copy: the observation's "success" views this tensor, and a later reset clears
+        # _prev_success in place, which would erase the success of the step before the reset
+        self._prev_success = success.to(self.device, copy=True)
         proprio = [v.reshape(self.num_envs, -1).float() for v in obs["agent"].values()]
         agent = env.agent
         if hasattr(agent, "tcp"):

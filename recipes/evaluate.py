@@ -25,6 +25,7 @@ def parse_args(argv=None):
     p.add_argument("--steps-per-subtask", type=int, default=60)
     p.add_argument("--cameras", default=None, help="default: the rig the checkpoint was trained with")
     p.add_argument("--image-size", type=int, default=None)
+    p.add_argument("--workers", type=int, default=0, help="envs in worker processes (0: this process)")
     p.add_argument("--out", default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help="config override at evaluation, e.g. --set policy.subtask_source=env")
@@ -46,7 +47,7 @@ def main(argv=None):
     factory = eval_env_factory(args.env_id, cfg, num_subtasks=args.num_subtasks, cameras=cameras, image_size=size,
                                seed=args.seed, steps_per_subtask=args.steps_per_subtask)
     start = time.time()
-    out = evaluate(policy, factory, args.episodes)
+    out = evaluate(policy, factory, args.episodes, workers=args.workers)
     out.update(checkpoint=str(args.checkpoint), iteration=state.get("iteration"), env_id=args.env_id,
                num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
                memory=cfg.policy.memory, overrides=args.overrides)

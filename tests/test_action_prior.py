@@ -86,3 +86,33 @@ def test_make_policy_inserts_the_prior_only_with_the_pointer():
         make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.target_head": "mlp"}))
     with pytest.raises(ValueError, match="action_prior"):
         make_policy(get_config("tiny").replace(**{"policy.action_prior": "waypoint"}))
+
+
+def test_a_policy_with_a_prior_starts_from_a_checkpoint_without_one(tmp_path):
+    from gm_rl.checkpoint import save_checkpoint
+    from gm_rl.config import as_dict, get_config
+    from gm_rl.modules.backbone import Backbone
+    from gm_rl.policy import find_module, init_from_checkpoint, make_policy
+
+    cfg = get_config("tiny")
+    torch.manual_seed(0)
+    source = make_policy(cfg)
+    save_checkpoint(dict(policy=source.state_dict(), config=as_dict(cfg)), str(tmp_path / "c.pt"))
+    torch.manual_seed(1)
+    target = make_policy(cfg.replace(**{"policy.action_prior": "pointer"}))
+    assert init_from_checkpoint(target, str(tmp_path / "c.pt")) == ["PointerActionPrior"]
+    for a, b in zip(find_module(source, Backbone).parameters(), find_module(target, Backbone).parameters()):
+        torch.testing.assert_close(a, b)
+    wider = make_policy(cfg.replace(**{"uma.llm_dim": 32}))
+    with pytest.raises(ValueError, match="does not fit"):
+        init_from_checkpoint(wider, str(tmp_path / "c.pt"))
+
+
+def test_dagger_rollouts_take_the_training_overrides():
+    import sys
+
+    sys.path.insert(0, "recipes")
+    from dagger import learner_overrides
+
+    assert learner_overrides(["--no-wandb", "--set", "policy.residual=False", "--extra-data", "a,b", "--set", "x.y=1"]) \
+        == ["policy.residual=False", "x.y=1"]

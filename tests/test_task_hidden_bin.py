@@ -76,6 +76,19 @@ def test_subtask_events_and_expert_success(cached_env):
         assert len(set(instructions)) >= min(k, 2)
 
 
+def test_success_survives_the_reset_that_follows_it(cached_env):
+    """A collector steps past a done step with ``step_and_maybe_reset``; the reset must not erase
+    the recorded success (it once did: the observation's ``success`` viewed a buffer the reset cleared
+    in place, so every evaluation counted successful episodes as failures)."""
+    env = cached_env(ENV_ID, "none", 64)
+    expert = make_expert(env)
+    td = _reset(env, 2, 2)
+    roll = env.rollout(90, expert, tensordict=td, auto_reset=False, break_when_any_done=False)
+    done = roll["next", "done"].reshape(-1).nonzero().reshape(-1)
+    assert len(done) >= 1
+    assert bool(roll["next", "success"].reshape(-1)[done[0]])
+
+
 def test_touching_the_wrong_lid_fails(cached_env):
     env = cached_env(ENV_ID, "none", 64)
     expert = make_expert(env)
