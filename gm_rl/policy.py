@@ -142,18 +142,12 @@ def load_policy(checkpoint: str, overrides=()):
     return policy.eval(), cfg, state
 
 
-def init_from_checkpoint(policy: TensorDictSequential, checkpoint: str, map_location=None) -> list:
+def init_from_checkpoint(policy: TensorDictSequential, checkpoint: str) -> list:
     """Load a BC checkpoint's weights into ``policy`` module by module, matched by class in order, so a
     policy with modules the checkpoint predates (e.g. ``PointerActionPrior``) starts from it. The
-    checkpoint's own policy is rebuilt from its stored config first, which makes a shape mismatch an
-    error naming the module. Returns the names of ``policy``'s modules that kept their initialisation."""
-    from gm_rl.checkpoint import load_checkpoint
-    from gm_rl.config import config_from_dict
-
-    state = load_checkpoint(checkpoint, map_location=map_location)
-    source = make_policy(config_from_dict(state["config"]))
-    source.load_state_dict(state["policy"])
-    pool = list(source.module)
+    checkpoint's own policy is rebuilt from its stored config first (``load_policy``), which makes a
+    shape mismatch an error naming the module; weights are copied onto ``policy``'s device. Returns the names of ``policy``'s modules that kept their initialisation."""
+    pool = list(load_policy(checkpoint)[0].module)
     fresh = []
     for module in policy.module:
         match = next((m for m in pool if type(m) is type(module)), None)

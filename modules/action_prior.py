@@ -31,6 +31,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from gm_rl.losses import weighted_mean
 from gm_rl.modules.target_head import fourier
 
 
@@ -89,6 +90,4 @@ def prior_loss(prior: torch.Tensor, position: torch.Tensor, target: torch.Tensor
     t = target[:, :3].to(position.dtype)
     wrong = (position.abs() > 1.0) & (torch.sign(position) != torch.sign(t))
     err = err + ((position.abs() - 1.0) * wrong).sum(-1) * 0.1
-    mask = torch.ones_like(err, dtype=torch.bool) if mask is None else mask.reshape(err.shape)
-    num, den = (err * mask).sum(), mask.sum()
-    return (num, den) if parts else num / den.clamp(min=1)
+    return weighted_mean(err, torch.ones_like(err) if mask is None else mask.reshape(err.shape), parts)

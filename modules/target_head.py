@@ -24,6 +24,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from gm_rl.losses import weighted_mean
 from gm_rl.modules.gaussian_tokens import pool_objects
 
 UNIT = 0.1  # metres per unit: one pd_ee_delta_pose position step
@@ -73,9 +74,7 @@ class TargetHead(TensorDictModuleBase):
     def loss(pred: torch.Tensor, label: torch.Tensor, mask: torch.Tensor | None = None, parts: bool = False):
         """Smooth-L1 over the 6 offsets: pred, label [B,6]; mask [B] bool. ``parts``: (sum, count)."""
         err = nn.functional.smooth_l1_loss(pred, label.to(pred.dtype), reduction="none").mean(-1)
-        mask = torch.ones_like(err, dtype=torch.bool) if mask is None else mask.reshape(err.shape)
-        num, den = (err * mask).sum(), mask.sum()
-        return (num, den) if parts else num / den.clamp(min=1)
+        return weighted_mean(err, torch.ones_like(err) if mask is None else mask.reshape(err.shape), parts)
 
 
 def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,

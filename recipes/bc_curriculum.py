@@ -217,7 +217,7 @@ def main(argv=None):
     history, start_iter = [], 0
     if args.init_from and not os.path.exists(ckpt_path):
         # modules the checkpoint predates (e.g. an action prior added to a trained policy) keep their init
-        fresh = init_from_checkpoint(policy, args.init_from, map_location=device)
+        fresh = init_from_checkpoint(policy, args.init_from)
         print(f"initialised from {args.init_from}" + (f" (new modules, not loaded: {fresh})" if fresh else ""))
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)

@@ -61,7 +61,7 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
         td = env.step(td)
         done = bool(td.get(("next", "done")).any())
         if done:
-            row["success"] = bool(td.get(("next", "success"), torch.zeros(1)).any()) if ("next", "success") in td.keys(True) else None
+            row["success"] = bool(td.get(("next", "success")).any())
             break
         td = step_mdp(td, keep_other=True)
     return rows
