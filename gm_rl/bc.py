@@ -353,12 +353,21 @@ def fit_normalizers(policy, episodes: list) -> None:
     find_module(policy, ProprioEncoder).set_statistics(torch.cat([e.get(("obs", "proprio")) for e in episodes]))
 
 
-def cache_dataset(dataset, policy, indices=None, progress: bool = True) -> list:
-    """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i]."""
+def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False) -> list:
+    """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i].
+
+    ``relabel``: first replace each episode's actions by the current scripted expert's
+    (``gm_rl.data.relabel``), e.g. after an expert changed."""
+    from gm_rl.data.relabel import expert_for, relabel_actions
+
     encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
+    expert = expert_for(dataset) if relabel else None
     indices = range(len(dataset)) if indices is None else indices
     out = []
     for i in tqdm(list(indices), desc="caching encoder outputs", disable=not progress):
-        out.append(cache_episode(dataset.episode(i), encoder, text, policy.config.policy.horizon))
+        episode = dataset.episode(i)
+        if expert is not None:
+            relabel_actions(episode, expert)
+        out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon))
     return out

@@ -50,6 +50,7 @@ class Args:
     demo_workers: int = 2
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
     extra_data: str = ""  # comma list of more dataset roots trained on in full (e.g. DAgger rounds: recipes/dagger.py)
+    relabel: bool = False  # label every training step with the current scripted expert (gm_rl.data.relabel)
     init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
     pretrain_batch: int = 64  # single steps per phase-1 batch
@@ -196,13 +197,13 @@ def main(argv=None):
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
-        episodes += cache_dataset(ds, policy, idx, progress=lead)
+        episodes += cache_dataset(ds, policy, idx, progress=lead, relabel=args.relabel)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
     for root in [r for r in args.extra_data.split(",") if r]:
         ds = DemoDataset(root)
         if lead:
             print(f"extra data {root}: {ds}")
-        episodes += cache_dataset(ds, policy, progress=lead)
+        episodes += cache_dataset(ds, policy, progress=lead, relabel=args.relabel)
         subtasks += [m["num_subtasks"] for m in ds.metas]
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     policy.to(device)

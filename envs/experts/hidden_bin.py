@@ -23,13 +23,19 @@ SAFE_HEIGHT = 0.08  # travel this far above a touch point
 RETREAT_Z = 0.20  # after dropping the cube in a bin, rise to this height
 
 
-def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT, xy_tolerance: float = 0.01):
+def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT, xy_tolerance: float = 0.01,
+          funnel: bool = False):
     """One step towards touching ``point`` [B, 3] from above (gripper closed, TCP pointing down).
 
     Phases from the state: far in xy and low -> rise; far in xy -> travel at ``point + safe_height``;
-    above the point -> descend onto it.
+    above the point -> descend onto it. ``funnel=True``: :func:`primitives.funnel_target` instead,
+    descending straight within ``3 * xy_tolerance`` (a lid's footprint is 13 cm wide).
     """
     tcp = tcp_pose[..., :3]
+    if funnel:
+        target = P.funnel_target(tcp, point, top=safe_height, dead_zone=3 * xy_tolerance)
+        rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(tcp[..., 0])))
+        return P.action(P.move_to(tcp, target), rot, P.CLOSED)
     col = lambda m: m.unsqueeze(-1)  # noqa: E731
     offset_xy = (point - tcp)[..., :2].norm(dim=-1)
     above = point.clone()
@@ -45,6 +51,11 @@ def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = S
 
 @register_expert("GM-HiddenBin-v1")
 class HiddenBinExpert(ScriptedExpert):
+    """``funnel=True`` (the default since session 6): continuous descent funnels
+    (:func:`primitives.funnel_target`) for the approach, the carry and the touch. ``funnel=False``
+    is the waypoint expert that recorded the sessions 1-5 demonstrations; ``--relabel`` in
+    ``recipes/bc_curriculum.py`` relabels those with the current expert."""
+
     in_keys = [
         ("privileged", "subtask_kind"),
         ("privileged", "tcp_pose"),
@@ -53,6 +64,10 @@ class HiddenBinExpert(ScriptedExpert):
         ("privileged", "is_grasped"),
         ("privileged", "target_placed"),
     ]
+
+    def __init__(self, funnel: bool = True):
+        super().__init__()
+        self.funnel = funnel
 
     def act(self, td):
         kind = td.get(("privileged", "subtask_kind")).reshape(-1)
@@ -63,11 +78,11 @@ class HiddenBinExpert(ScriptedExpert):
         placed = td.get(("privileged", "target_placed")).reshape(-1).bool()
         col = lambda m: m.unsqueeze(-1)  # noqa: E731
 
-        pick = P.pick_place(tcp, obj, goal, grasped)
-        # pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the goal
+        pick = P.pick_place(tcp, obj, goal, grasped, funnel=self.funnel)
+        # (waypoint expert) pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the goal
         # in xy while lowering (the arm drifts near its base); within 3 cm, lower and correct at once.
         off = (goal - obj[..., :3])[..., :2].norm(dim=-1)
-        lowering = grasped & (off < 0.03) & (obj[..., 2] < goal[..., 2] + P.HOVER + 0.01)
+        lowering = grasped & (off < 0.03) & (not self.funnel) & (obj[..., 2] < goal[..., 2] + P.HOVER + 0.01)
         at_goal = (goal - obj[..., :3]).norm(dim=-1) < 0.012
         place = P.action(P.move_to(tcp[..., :3], tcp[..., :3] + goal - obj[..., :3]), pick[..., 3:6], torch.where(at_goal, P.OPEN, P.CLOSED))
         pick = torch.where(col(lowering), place, pick)
@@ -75,6 +90,6 @@ class HiddenBinExpert(ScriptedExpert):
         up[..., 2] = torch.clamp(up[..., 2], min=RETREAT_Z)
         retreat = P.action(P.move_to(tcp[..., :3], up), torch.zeros_like(tcp[..., :3]), P.OPEN)
         bin_action = torch.where(col(placed & ~grasped), retreat, pick)
-        touch_action = touch(tcp, goal)
+        touch_action = touch(tcp, goal, funnel=self.funnel)
         out = torch.where(col(kind == KIND_PUT_IN_BIN), bin_action, pick)
         return torch.where(col(kind == KIND_TOUCH_LID), touch_action, out)

@@ -73,6 +73,28 @@ def orient_down(tcp_quat: torch.Tensor, yaw: torch.Tensor, gain: float = 1.0) ->
     return (error * gain / ROT_SCALE).clamp(-1.0, 1.0)
 
 
+def funnel_target(pos: torch.Tensor, point: torch.Tensor, *, top: float = HOVER, gain: float = 2.0,
+                  dead_zone: float = 0.005, climb: float = 0.03) -> torch.Tensor:
+    """Where ``pos`` [..., 3] should head to reach ``point`` [..., 3] from above, as a *continuous*
+    function of the state (the descent funnel).
+
+    The allowed height above ``point`` grows with the xy offset, ``h = clamp(gain * (|dxy| -
+    dead_zone), 0, top)``, so the approach descends while it closes in and lands on the point when
+    aligned. Below the funnel's surface, xy motion fades out over ``climb`` metres of deficit, so a
+    low gripper rises before it sweeps sideways. Why: a waypoint expert switches from "hover" to
+    "descend" on a millimetre threshold; a policy that estimates the offset to ~1 cm averages the
+    two labels into "stay" and stalls. A continuous label has no such edge to average across.
+    """
+    off = (point - pos)[..., :2].norm(dim=-1, keepdim=True)
+    height = (gain * (off - dead_zone)).clamp(0.0, top)
+    target = point.clone()
+    target[..., 2:] = point[..., 2:] + height
+    deficit = target[..., 2:] - pos[..., 2:]
+    xy_scale = (1.0 - deficit / climb).clamp(0.0, 1.0)
+    target[..., :2] = pos[..., :2] + (point[..., :2] - pos[..., :2]) * xy_scale
+    return target
+
+
 def action(dpos: torch.Tensor, drot: torch.Tensor, gripper: torch.Tensor | float) -> torch.Tensor:
     """Assemble ``[dpos, drot, g]`` -> [..., 7]."""
     g = torch.as_tensor(gripper, dtype=dpos.dtype, device=dpos.device).expand(dpos.shape[:-1]).unsqueeze(-1)
@@ -88,6 +110,7 @@ def pick_place(
     grasp_height: float = 0.0,
     place_tolerance: float = 0.012,
     align_tolerance: float = 0.008,
+    funnel: bool = False,
 ) -> torch.Tensor:
     """One step of a stateless pick-and-place of a box-like object.
 
@@ -99,7 +122,9 @@ def pick_place(
 
     Phases, chosen from the state: carry (grasped: lift, travel above the goal, lower, release);
     retreat (released at the goal: rise with the gripper open); approach (hover above the
-    object, aligned in yaw); descend; close.
+    object, aligned in yaw); descend; close. ``funnel=True`` replaces the hover/descend waypoints
+    of the approach and the carry by :func:`funnel_target` (the position label is then continuous
+    in the state; only the gripper and the grasp flag still switch).
     """
     tcp, obj = tcp_pose[..., :3], obj_pose[..., :3]
     up = torch.tensor([0.0, 0.0, 1.0], device=tcp.device)
@@ -118,6 +143,8 @@ def pick_place(
     carry_target = torch.where(
         col(far_from_goal), torch.where(col(too_low), rise, tcp + hover_goal - obj), tcp + goal_pos - obj
     )
+    if funnel:
+        carry_target = tcp + funnel_target(obj, goal_pos) - obj
     carry = action(move_to(tcp, carry_target), rot, torch.where(at_goal, OPEN, CLOSED))
 
     # retreat: released at the goal, rise with the gripper open
@@ -132,6 +159,8 @@ def pick_place(
     approach_target = torch.where(
         col(aligned), grasp_point, torch.where(col(lift_first), tcp + (hover_obj - tcp) * up, hover_obj)
     )
+    if funnel:
+        approach_target = funnel_target(tcp, grasp_point)
     approach = action(move_to(tcp, approach_target), rot, torch.where(aligned & (height < 0.01), CLOSED, OPEN))
 
     out = torch.where(col(grasped), carry, approach)
