@@ -1,8 +1,9 @@
 """Evaluate a policy on a task with TorchRL collectors: success rate over N episodes and the
 memory's behaviour (size, inserts, prunes, mean eta) per step.
 
-In this process (default, ``workers=0``): one ``Collector``; the env is seeded once (``seed``), so
-the sequence of evaluation episodes is fixed by the seed; use seeds away from the demonstrations'
+In this process (default, ``workers=0``): one ``Collector``; the env is seeded once (``seed``), and
+torch's global generator with the same seed (restored afterwards), so the sequence of evaluation
+episodes is fixed by the seed; use seeds away from the demonstrations'
 (``collect_demos`` uses 0..N-1). Episodes end at success, failure or ``steps_per_subtask *
 num_subtasks`` steps. The memory is dropped from collected batches (``postproc``) so rollouts do not
 store the Gaussians of every frame.
@@ -133,6 +134,19 @@ def evaluate(policy, env_factory, episodes: int, *, frames_per_batch: int = 64, 
     if workers > 0:
         return _evaluate_in_workers(policy, env_factory, episodes, workers=workers, frames_per_batch=frames_per_batch,
                                     progress=progress, max_restarts=max_restarts, seed=seed)
+    # torch's global generator drives the frozen encoder's pixel sampling and any policy noise: seed
+    # it as a worker seeds its stream (``_Reseeded``), inside fork_rng so the caller's state survives
+    with torch.random.fork_rng():
+        torch.manual_seed(_base_seed(env_factory, seed))
+        return _evaluate_here(policy, env_factory, episodes, frames_per_batch=frames_per_batch, progress=progress,
+                              recorder=recorder)
+
+
+def _base_seed(env_factory, seed: int | None) -> int:
+    return int(seed if seed is not None else getattr(env_factory, "seed", 0) or 0)
+
+
+def _evaluate_here(policy, env_factory, episodes: int, *, frames_per_batch: int, progress: bool, recorder) -> dict:
     from torchrl.collectors import Collector
 
     postproc = _drop_memory if recorder is None else _RecordThenDrop(recorder)
@@ -308,7 +322,7 @@ def _run_collector(policy, factories: list, need: int, generation: int, first_st
 
 def _evaluate_in_workers(policy, env_factory, episodes: int, *, workers: int, frames_per_batch: int, progress: bool,
                          max_restarts: int, seed: int | None) -> dict:
-    base = seed if seed is not None else int(getattr(env_factory, "seed", 0) or 0)
+    base = _base_seed(env_factory, seed)
     accepted, restarts, generation = [], 0, 0
     threads = torch.get_num_threads()  # torchrl lowers this process's threads while its workers run
     bar = tqdm(total=episodes, desc=f"evaluating ({workers} workers)", disable=not progress)

@@ -79,3 +79,27 @@ def test_multisync_collector_random_policy():
     b = batches[0]
     assert b["obs", "depth"].dtype == torch.float32
     assert torch.isfinite(b["next", "reward"]).all()
+
+
+def test_in_process_evaluation_is_reproducible_and_keeps_the_callers_generator():
+    """``evaluate(workers=0)`` seeds torch's global generator from the factory's seed (the frozen
+    encoder and any policy noise draw from it), inside ``fork_rng``: two runs take the same actions
+    and the caller's generator state is untouched. (Before, the same seed gave different episodes.)"""
+    from gm_rl.evaluation import evaluate
+
+    def noisy(td):
+        return td.set("action", torch.rand(*td.batch_size, 7) * 2 - 1)
+
+    factory = functools.partial(make_env, "PickCube-v1", cameras="none", seed=5, max_episode_steps=4)
+    factory.seed = 5
+
+    def actions():
+        seen = []
+        evaluate(noisy, factory, 2, frames_per_batch=4, progress=False, recorder=lambda b: seen.append(b["action"].clone()))
+        return torch.cat(seen)
+
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    first, second = actions(), actions()
+    assert torch.equal(first, second)
+    assert torch.equal(torch.get_rng_state(), state)
