@@ -72,3 +72,6 @@ def test_relabelled_rollout_on_the_real_simulator(tmp_path):
     torch.testing.assert_close(relabel, episode.get("action").float())
     cached = cache_dataset(ds, make_policy(cfg), progress=False)[0]
     assert cached.get("target_offset").shape == (4, 6)
+    # --relabel on data the current expert labelled changes nothing (the labels are its own)
+    relabelled = cache_dataset(ds, make_policy(cfg), progress=False, relabel=True)[0]
+    torch.testing.assert_close(relabelled.get("action_chunk"), cached.get("action_chunk"))
