@@ -84,3 +84,14 @@ def test_both_experts_solve_the_real_task_and_relabelling_reproduces_the_recorde
         other = relabel_actions(roll.clone(), HiddenBinExpert(funnel=not funnel))
         assert torch.equal(other["action"][..., 3:], roll["action"][..., 3:])
         assert not torch.equal(other["action"][..., :3], roll["action"][..., :3])
+
+
+def test_funnel_expert_releases_a_cube_lowered_past_the_release_point_over_the_bin():
+    """put_in_bin: a held cube 2 cm below the release point, 1 cm off the bin's centre, is released
+    by the funnel expert (it drops in); the waypoint expert keeps holding it (its 1.2 cm ball)."""
+    goal = (0.0, 0.2, 0.11)
+    state = lambda: _privileged((0.01, 0.2, 0.09), (0.01, 0.2, 0.09), goal, kind=0, grasped=True)  # noqa: E731
+    assert HiddenBinExpert(funnel=True)(state())["action"][0, 6].item() == P.OPEN
+    assert HiddenBinExpert(funnel=False)(state())["action"][0, 6].item() == P.CLOSED
+    away = _privileged((0.05, 0.2, 0.09), (0.05, 0.2, 0.09), goal, kind=0, grasped=True)  # 5 cm off: over the wall
+    assert HiddenBinExpert(funnel=True)(away)["action"][0, 6].item() == P.CLOSED

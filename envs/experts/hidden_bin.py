@@ -21,6 +21,7 @@ from gm_rl.envs.experts.base import ScriptedExpert, register_expert
 KIND_PUT_IN_BIN, KIND_PICK_PLACE, KIND_TOUCH_LID = 0, 1, 2
 SAFE_HEIGHT = 0.08  # travel this far above a touch point
 RETREAT_Z = 0.20  # after dropping the cube in a bin, rise to this height
+RELEASE_XY = 0.025  # (funnel expert) release a held cube within this xy distance of the bin's centre
 
 
 def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT, xy_tolerance: float = 0.01,
@@ -89,6 +90,12 @@ class HiddenBinExpert(ScriptedExpert):
         up = tcp[..., :3].clone()
         up[..., 2] = torch.clamp(up[..., 2], min=RETREAT_Z)
         retreat = P.action(P.move_to(tcp[..., :3], up), torch.zeros_like(tcp[..., :3]), P.OPEN)
+        if self.funnel:
+            # release anywhere over the bin's opening at or below the release point, not only within
+            # 1.2 cm of it: a held cube lowered past the point (the policy's ~1 cm depth error) then
+            # still drops in, where the ball-shaped condition left a policy holding it, stalled.
+            over_bin = grasped & (off < RELEASE_XY) & (obj[..., 2] < goal[..., 2] + 0.012)
+            pick = torch.where(col(over_bin), torch.cat([pick[..., :6], torch.full_like(pick[..., 6:], P.OPEN)], -1), pick)
         bin_action = torch.where(col(placed & ~grasped), retreat, pick)
         touch_action = touch(tcp, goal, funnel=self.funnel)
         out = torch.where(col(kind == KIND_PUT_IN_BIN), bin_action, pick)
