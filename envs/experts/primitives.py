@@ -21,6 +21,7 @@ POS_SCALE = 0.1  # metres per unit action
 ROT_SCALE = 0.1  # radians per unit action
 OPEN, CLOSED = 1.0, -1.0
 HOVER = 0.10  # metres above the grasp / place point while travelling
+CARRY_GAIN, CARRY_CLIMB = 1.0, 0.06  # pick_place(funnel=True): the carry's funnel (see funnel_target)
 
 
 def matrix_log(rot: torch.Tensor) -> torch.Tensor:
@@ -144,7 +145,10 @@ def pick_place(
         col(far_from_goal), torch.where(col(too_low), rise, tcp + hover_goal - obj), tcp + goal_pos - obj
     )
     if funnel:
-        carry_target = tcp + funnel_target(obj, goal_pos) - obj
+        # a shallower funnel for the held object than for the approach: with the approach's (gain 2,
+        # 3 cm climb) a 1 cm error in the goal offset flipped "rise" and "descend towards the goal"
+        # above the bin, the policy averaged them and stalled (docs/RESULTS.md, session 6)
+        carry_target = tcp + funnel_target(obj, goal_pos, gain=CARRY_GAIN, climb=CARRY_CLIMB) - obj
     carry = action(move_to(tcp, carry_target), rot, torch.where(at_goal, OPEN, CLOSED))
 
     # retreat: released at the goal, rise with the gripper open
