@@ -1,0 +1,75 @@
+"""How well does a policy fit its BC labels on a dataset's states? Offline, per phase of the task.
+
+    bash scripts/gm python recipes/label_fit.py runs/bc_curriculum/hb_funnel/checkpoint.pt data/dagger/hb_dagger_funnel/round_0
+
+Runs the policy on every step of the dataset as single-step training does (empty memory, teacher-
+forced sub-task index), relabelled with the current scripted expert (``--no-relabel``: the stored
+labels), and prints the mean absolute error of the action it would execute (the prior's, or the
+diffusion head's first chunk step when the policy has no prior) against the label's position
+dims, for all steps, the steps with the object grasped, and "carry near the goal, above it"
+(grasped, first sub-task, the goal 1.5-7 cm away in xy and over 2 cm below the object): the
+states where session 6's policies stalled (docs/RESULTS.md). A closed-loop failure in states the
+policy fits well points at distribution shift; one in states it fits badly, at the labels or the model.
+"""
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("checkpoint")
+    p.add_argument("dataset", help="a DemoDataset root (demonstrations or a DAgger round)")
+    p.add_argument("--relabel", default=True, action=argparse.BooleanOptionalAction)
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def main(args):
+    from gm_rl.bc import SequenceBC, cache_dataset
+    from gm_rl.data import DemoDataset
+    from gm_rl.modules.action_prior import PRIOR
+    from gm_rl.modules.gaussian_encoder import GaussianEncoder
+    from gm_rl.policy import find_module, load_policy
+
+    torch.manual_seed(args.seed)
+    policy, _, _ = load_policy(args.checkpoint)
+    find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
+    dataset = DemoDataset(args.dataset)
+    cached = cache_dataset(dataset, policy, relabel=args.relabel)
+    trainer = SequenceBC(policy, optimizer=None)
+    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": []}
+    with torch.no_grad():
+        for i, episode in enumerate(cached):
+            td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
+            td.set("memory", trainer.memory.initial_state(td.shape[0]))
+            td.set("write_memory", torch.zeros(td.shape[0], 1, dtype=torch.bool))
+            td = trainer.forward_step(td)
+            if trainer.prior is not None:
+                predicted = td.get(PRIOR)[:, :3]
+            else:
+                predicted = trainer.head(td).get("action")[:, :3]
+            offset = episode.get("target_offset")  # [T, 6] true TCP->object, TCP->goal (0.1 m units)
+            rel = (offset[:, 3:] - offset[:, :3]) * 0.1  # goal - object, metres
+            grasped = dataset.episode(i).get(("privileged", "is_grasped")).reshape(-1).bool()
+            near = rel[:, :2].norm(dim=-1)
+            carry = grasped & (episode.get(("task", "subtask")).reshape(-1) == 0) & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
+            for key, value in (("predicted", predicted), ("label", episode.get("action_chunk")[:, 0, :3]),
+                               ("grasped", grasped), ("carry near the goal, above it", carry)):
+                rows[key].append(value)
+    cat = {k: torch.cat(v) for k, v in rows.items()}
+    error = (cat["predicted"] - cat["label"]).abs()
+    print(f"{args.checkpoint} on {args.dataset} ({'relabelled' if args.relabel else 'stored labels'}), position dims x y z:")
+    for name in ("all", "grasped", "carry near the goal, above it"):
+        m = torch.ones_like(cat["grasped"]) if name == "all" else cat[name]
+        if not m.any():
+            print(f"  {name:32s} no steps")
+            continue
+        print(f"  {name:32s} steps {int(m.sum()):6d}  mean |error| {error[m].mean(0).numpy().round(3)}  "
+              f"label mean {cat['label'][m].mean(0).numpy().round(2)}  predicted mean {cat['predicted'][m].mean(0).numpy().round(2)}")
+
+
+if __name__ == "__main__":
+    main(parse_args())
