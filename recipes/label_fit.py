@@ -8,8 +8,10 @@ labels), and prints the mean absolute error of the action it would execute (the 
 diffusion head's first chunk step when the policy has no prior) against the label's position
 dims, for all steps, the steps with the object grasped, and "carry near the goal, above it"
 (grasped, first sub-task, the goal 1.5-7 cm away in xy and over 2 cm below the object): the
-states where session 6's policies stalled (docs/RESULTS.md). A closed-loop failure in states the
-policy fits well points at distribution shift; one in states it fits badly, at the labels or the model.
+states where session 6's policies stalled (docs/RESULTS.md). For a policy with a pointer it also
+prints the pointer's TCP-to-object error per sub-task kind (``privileged/subtask_kind``). A
+closed-loop failure in states the policy fits well points at distribution shift; one in states it
+fits badly, at the labels or the model. ``--indices`` / ``--min-subtasks`` pick episodes.
 """
 from __future__ import annotations
 
@@ -24,6 +26,8 @@ def parse_args(argv=None):
     p.add_argument("dataset", help="a DemoDataset root (demonstrations or a DAgger round)")
     p.add_argument("--relabel", default=True, action=argparse.BooleanOptionalAction)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--min-subtasks", type=int, default=0, help="only episodes with at least this many sub-tasks")
+    p.add_argument("--max-episodes", type=int, default=0, help="at most this many episodes (0: all)")
     return p.parse_args(argv)
 
 
@@ -38,11 +42,13 @@ def main(args):
     policy, _, _ = load_policy(args.checkpoint)
     find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
     dataset = DemoDataset(args.dataset)
-    cached = cache_dataset(dataset, policy, relabel=args.relabel)
+    indices = [i for i in range(len(dataset)) if dataset.metas[i]["num_subtasks"] >= args.min_subtasks]
+    indices = indices[:args.max_episodes] if args.max_episodes else indices
+    cached = cache_dataset(dataset, policy, indices, relabel=args.relabel)
     trainer = SequenceBC(policy, optimizer=None)
-    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": []}
+    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": [], "pointer": [], "kind": []}
     with torch.no_grad():
-        for i, episode in enumerate(cached):
+        for i, episode in zip(indices, cached):
             td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
             td.set("memory", trainer.memory.initial_state(td.shape[0]))
             td.set("write_memory", torch.zeros(td.shape[0], 1, dtype=torch.bool))
@@ -53,13 +59,17 @@ def main(args):
                 predicted = trainer.head(td).get("action")[:, :3]
             offset = episode.get("target_offset")  # [T, 6] true TCP->object, TCP->goal (0.1 m units)
             rel = (offset[:, 3:] - offset[:, :3]) * 0.1  # goal - object, metres
-            grasped = dataset.episode(i).get(("privileged", "is_grasped")).reshape(-1).bool()
+            raw = dataset.episode(i)
+            grasped = raw.get(("privileged", "is_grasped")).reshape(-1).bool()
+            if ("policy", "target_offset") in td.keys(True):  # the pointer's prediction, 0.1 m units -> cm
+                rows["pointer"].append((td.get(("policy", "target_offset"))[:, :3] - offset[:, :3]).norm(dim=-1) * 10)
+                rows["kind"].append(raw.get(("privileged", "subtask_kind")).reshape(-1))
             near = rel[:, :2].norm(dim=-1)
             carry = grasped & (episode.get(("task", "subtask")).reshape(-1) == 0) & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
             for key, value in (("predicted", predicted), ("label", episode.get("action_chunk")[:, 0, :3]),
                                ("grasped", grasped), ("carry near the goal, above it", carry)):
                 rows[key].append(value)
-    cat = {k: torch.cat(v) for k, v in rows.items()}
+    cat = {k: torch.cat(v) for k, v in rows.items() if v}
     error = (cat["predicted"] - cat["label"]).abs()
     print(f"{args.checkpoint} on {args.dataset} ({'relabelled' if args.relabel else 'stored labels'}), position dims x y z:")
     for name in ("all", "grasped", "carry near the goal, above it"):
@@ -69,6 +79,11 @@ def main(args):
             continue
         print(f"  {name:32s} steps {int(m.sum()):6d}  mean |error| {error[m].mean(0).numpy().round(3)}  "
               f"label mean {cat['label'][m].mean(0).numpy().round(2)}  predicted mean {cat['predicted'][m].mean(0).numpy().round(2)}")
+    if "pointer" in cat:
+        print("pointer's TCP-to-object error (cm) per sub-task kind:")
+        for kind in cat["kind"].unique().tolist():
+            err = cat["pointer"][cat["kind"] == kind]
+            print(f"  kind {kind}: steps {err.numel():6d}  median {err.median().item():5.1f}  share over 5 cm {(err > 5).float().mean().item():.2f}")
 
 
 if __name__ == "__main__":
