@@ -33,9 +33,9 @@ def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = S
     descending straight within ``3 * xy_tolerance`` (a lid's footprint is 13 cm wide).
     """
     tcp = tcp_pose[..., :3]
+    rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(tcp[..., 0])))
     if funnel:
         target = P.funnel_target(tcp, point, top=safe_height, dead_zone=3 * xy_tolerance)
-        rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(tcp[..., 0])))
         return P.action(P.move_to(tcp, target), rot, P.CLOSED)
     col = lambda m: m.unsqueeze(-1)  # noqa: E731
     offset_xy = (point - tcp)[..., :2].norm(dim=-1)
@@ -46,7 +46,6 @@ def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = S
     rise = tcp.clone()
     rise[..., 2] = above[..., 2]
     target = torch.where(col(far), torch.where(col(low & (offset_xy > 3 * xy_tolerance)), rise, above), point)
-    rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(offset_xy)))
     return P.action(P.move_to(tcp, target), rot, P.CLOSED)
 
 
