@@ -43,7 +43,7 @@ def test_mixture_rejects_a_beta_outside_0_1():
 
 
 @pytest.mark.sim
-def test_relabelled_rollout_on_the_real_simulator(tmp_path):
+def test_relabelled_rollout_on_the_real_simulator(tmp_path, capsys):
     from gm_rl.bc import cache_dataset
     from gm_rl.checkpoint import save_checkpoint
     from gm_rl.config import as_dict, get_config
@@ -75,3 +75,13 @@ def test_relabelled_rollout_on_the_real_simulator(tmp_path):
     # --relabel on data the current expert labelled changes nothing (the labels are its own)
     relabelled = cache_dataset(ds, make_policy(cfg), progress=False, relabel=True)[0]
     torch.testing.assert_close(relabelled.get("action_chunk"), cached.get("action_chunk"))
+    # recipes/label_fit.py reads the same round and checkpoint (the fit of the labels per phase)
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("label_fit", Path(__file__).resolve().parents[1] / "recipes" / "label_fit.py")
+    label_fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(label_fit)
+    label_fit.main(label_fit.parse_args([str(ckpt), str(out)]))
+    printed = capsys.readouterr().out
+    assert "all                              steps      4" in printed and "mean |error|" in printed
