@@ -5,12 +5,16 @@
 
 The policy is rebuilt from the config stored in the checkpoint (``make_policy``) and its weights
 are loaded after the checksum is verified. Results go to ``--out`` (default: next to the
-checkpoint, ``eval_<env>_<k>.json``) and are printed as a table row.
+checkpoint, ``eval_<env>_<k>.json``, with the ``--set`` overrides appended, e.g.
+``eval_GM-HiddenBin-v1_2_policy.memory=False.json``, so a memory-off evaluation never overwrites
+the memory-on one) and are printed as a table row.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import time
 from pathlib import Path
 
@@ -32,6 +36,12 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def default_out(checkpoint: str, env_id: str, num_subtasks: int, overrides) -> Path:
+    """``eval_<env>_<k>[_<override>...].json`` beside ``checkpoint`` (unsafe filename characters -> ``-``)."""
+    parts = [f"eval_{env_id}_{num_subtasks}"] + [re.sub(r"[^A-Za-z0-9._=-]", "-", o) for o in overrides]
+    return Path(checkpoint).parent / ("_".join(parts) + ".json")
+
+
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -51,8 +61,10 @@ def main(argv=None):
     out.update(checkpoint=str(args.checkpoint), iteration=state.get("iteration"), env_id=args.env_id,
                num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
                memory=cfg.policy.memory, overrides=args.overrides)
-    path = Path(args.out or Path(args.checkpoint).parent / f"eval_{args.env_id}_{args.num_subtasks}.json")
-    path.write_text(json.dumps(out, indent=1))
+    path = Path(args.out) if args.out else default_out(args.checkpoint, args.env_id, args.num_subtasks, args.overrides)
+    tmp = path.with_name(f".{path.name}.tmp")  # atomic: a killed run leaves no half-written result
+    tmp.write_text(json.dumps(out, indent=1))
+    os.replace(tmp, path)
     print(f"| {args.env_id} | {args.num_subtasks} | memory {'on' if cfg.policy.memory else 'off'} | "
           f"{100 * out['success_rate']:.0f}% | {len(out['episodes'])} episodes | iteration {out['iteration']} |")
     print(f"written {path}")

@@ -1,0 +1,16 @@
+"""recipes/evaluate.py's result file names."""
+import importlib.util
+from pathlib import Path
+
+spec = importlib.util.spec_from_file_location("evaluate_recipe", Path(__file__).resolve().parents[1] / "recipes" / "evaluate.py")
+evaluate_recipe = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(evaluate_recipe)
+
+
+def test_an_evaluation_with_overrides_does_not_overwrite_the_plain_one():
+    plain = evaluate_recipe.default_out("runs/x/checkpoint.pt", "GM-HiddenBin-v1", 2, [])
+    off = evaluate_recipe.default_out("runs/x/checkpoint.pt", "GM-HiddenBin-v1", 2, ["policy.memory=False"])
+    assert plain == Path("runs/x/eval_GM-HiddenBin-v1_2.json")
+    assert off == Path("runs/x/eval_GM-HiddenBin-v1_2_policy.memory=False.json")
+    odd = evaluate_recipe.default_out("c.pt", "E", 3, ["a.b=x/y z"])
+    assert "/" not in odd.name and " " not in odd.name
