@@ -79,22 +79,24 @@ class HiddenBinExpert(ScriptedExpert):
         col = lambda m: m.unsqueeze(-1)  # noqa: E731
 
         pick = P.pick_place(tcp, obj, goal, grasped, funnel=self.funnel)
-        # (waypoint expert) pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the goal
-        # in xy while lowering (the arm drifts near its base); within 3 cm, lower and correct at once.
         off = (goal - obj[..., :3])[..., :2].norm(dim=-1)
-        lowering = grasped & (off < 0.03) & (not self.funnel) & (obj[..., 2] < goal[..., 2] + P.HOVER + 0.01)
-        at_goal = (goal - obj[..., :3]).norm(dim=-1) < 0.012
-        place = P.action(P.move_to(tcp[..., :3], tcp[..., :3] + goal - obj[..., :3]), pick[..., 3:6], torch.where(at_goal, P.OPEN, P.CLOSED))
-        pick = torch.where(col(lowering), place, pick)
-        up = tcp[..., :3].clone()
-        up[..., 2] = torch.clamp(up[..., 2], min=RETREAT_Z)
-        retreat = P.action(P.move_to(tcp[..., :3], up), torch.zeros_like(tcp[..., :3]), P.OPEN)
         if self.funnel:
             # release anywhere over the bin's opening at or below the release point, not only within
             # 1.2 cm of it: a held cube lowered past the point (the policy's ~1 cm depth error) then
             # still drops in, where the ball-shaped condition left a policy holding it, stalled.
             over_bin = grasped & (off < RELEASE_XY) & (obj[..., 2] < goal[..., 2] + 0.012)
             pick = torch.where(col(over_bin), torch.cat([pick[..., :6], torch.full_like(pick[..., 6:], P.OPEN)], -1), pick)
+        else:
+            # pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the
+            # goal in xy while lowering (the arm drifts near its base); within 3 cm, lower and correct at once.
+            lowering = grasped & (off < 0.03) & (obj[..., 2] < goal[..., 2] + P.HOVER + 0.01)
+            at_goal = (goal - obj[..., :3]).norm(dim=-1) < 0.012
+            place = P.action(P.move_to(tcp[..., :3], tcp[..., :3] + goal - obj[..., :3]), pick[..., 3:6],
+                             torch.where(at_goal, P.OPEN, P.CLOSED))
+            pick = torch.where(col(lowering), place, pick)
+        up = tcp[..., :3].clone()
+        up[..., 2] = torch.clamp(up[..., 2], min=RETREAT_Z)
+        retreat = P.action(P.move_to(tcp[..., :3], up), torch.zeros_like(tcp[..., :3]), P.OPEN)
         bin_action = torch.where(col(placed & ~grasped), retreat, pick)
         touch_action = touch(tcp, goal, funnel=self.funnel)
         out = torch.where(col(kind == KIND_PUT_IN_BIN), bin_action, pick)

@@ -137,18 +137,19 @@ def pick_place(
 
     # carry: rise to hover height, travel above the goal, lower, release
     at_goal = (obj - goal_pos).norm(dim=-1) < place_tolerance
-    hover_goal = goal_pos + HOVER * up
-    far_from_goal = (goal_pos - obj)[..., :2].norm(dim=-1) > 0.015
-    too_low = (hover_goal - obj)[..., 2] > 0.02
-    rise = tcp + (hover_goal - obj) * up
-    carry_target = torch.where(
-        col(far_from_goal), torch.where(col(too_low), rise, tcp + hover_goal - obj), tcp + goal_pos - obj
-    )
     if funnel:
         # a shallower funnel for the held object than for the approach: with the approach's (gain 2,
         # 3 cm climb) a 1 cm error in the goal offset flipped "rise" and "descend towards the goal"
         # above the bin, the policy averaged them and stalled (docs/RESULTS.md, session 6)
         carry_target = tcp + funnel_target(obj, goal_pos, gain=CARRY_GAIN, climb=CARRY_CLIMB) - obj
+    else:
+        hover_goal = goal_pos + HOVER * up
+        far_from_goal = (goal_pos - obj)[..., :2].norm(dim=-1) > 0.015
+        too_low = (hover_goal - obj)[..., 2] > 0.02
+        rise = tcp + (hover_goal - obj) * up
+        carry_target = torch.where(
+            col(far_from_goal), torch.where(col(too_low), rise, tcp + hover_goal - obj), tcp + goal_pos - obj
+        )
     carry = action(move_to(tcp, carry_target), rot, torch.where(at_goal, OPEN, CLOSED))
 
     # retreat: released at the goal, rise with the gripper open
@@ -158,13 +159,14 @@ def pick_place(
     offset_xy = (grasp_point - tcp)[..., :2].norm(dim=-1)
     height = (tcp - grasp_point)[..., 2]
     aligned = offset_xy < torch.where(height < HOVER / 2, 2 * align_tolerance, align_tolerance)
-    hover_obj = grasp_point + HOVER * up
-    lift_first = (height < HOVER / 2) & (offset_xy > 0.03)
-    approach_target = torch.where(
-        col(aligned), grasp_point, torch.where(col(lift_first), tcp + (hover_obj - tcp) * up, hover_obj)
-    )
     if funnel:
         approach_target = funnel_target(tcp, grasp_point)
+    else:
+        hover_obj = grasp_point + HOVER * up
+        lift_first = (height < HOVER / 2) & (offset_xy > 0.03)
+        approach_target = torch.where(
+            col(aligned), grasp_point, torch.where(col(lift_first), tcp + (hover_obj - tcp) * up, hover_obj)
+        )
     approach = action(move_to(tcp, approach_target), rot, torch.where(aligned & (height < 0.01), CLOSED, OPEN))
 
     out = torch.where(col(grasped), carry, approach)
