@@ -11,7 +11,7 @@ dims, for all steps, the steps with the object grasped, and "carry near the goal
 states where session 6's policies stalled (docs/RESULTS.md). For a policy with a pointer it also
 prints the pointer's TCP-to-object error per sub-task kind (``privileged/subtask_kind``). A
 closed-loop failure in states the policy fits well points at distribution shift; one in states it
-fits badly, at the labels or the model. ``--indices`` / ``--min-subtasks`` pick episodes.
+fits badly, at the labels or the model. ``--min-subtasks`` / ``--max-episodes`` pick episodes.
 """
 from __future__ import annotations
 

@@ -85,7 +85,7 @@ class HiddenBinExpert(ScriptedExpert):
             # 1.2 cm of it: a held cube lowered past the point (the policy's ~1 cm depth error) then
             # still drops in, where the ball-shaped condition left a policy holding it, stalled.
             over_bin = grasped & (off < RELEASE_XY) & (obj[..., 2] < goal[..., 2] + 0.012)
-            pick = torch.where(col(over_bin), torch.cat([pick[..., :6], torch.full_like(pick[..., 6:], P.OPEN)], -1), pick)
+            pick = torch.where(col(over_bin), P.action(pick[..., :3], pick[..., 3:6], P.OPEN), pick)
         else:
             # pick_place rises back to hover height whenever the held object drifts > 1.5 cm off the
             # goal in xy while lowering (the arm drifts near its base); within 3 cm, lower and correct at once.
