@@ -154,6 +154,33 @@ def test_last_instruction_names_no_bin(cached_env):
     assert torch.equal(a["privileged", "object_pose"], b["privileged", "object_pose"])
 
 
+def test_pick_place_targets_the_twin_nearer_to_the_marker(cached_env):
+    """Of two identical cubes the plan (so the expert and the privileged target) names the one nearer
+    to the marker, an observable choice; the expert then moves that one and completes the episode."""
+    env = cached_env(ENV_ID, "none", 64)
+    u = env.unwrapped
+    expert = make_expert(env)
+    ambiguous = 0
+    for seed in range(30):
+        td = _reset(env, seed, 3)
+        st = u.plans[0][1]
+        assert st.kind == "pick_place" and st.args["obj"] in st.args["candidates"]
+        if len(st.args["candidates"]) < 2:
+            continue
+        ambiguous += 1
+        cubes = torch.stack([c.pose.p[0, :2] for c in u.cubes])
+        marker = u.marker_xy[0, st.args["marker"]]
+        dist = {c: float((cubes[c] - marker).norm()) for c in st.args["candidates"]}
+        assert dist[st.args["obj"]] == min(dist.values()), (seed, dist)
+        if ambiguous == 1:  # one episode through the simulator: the expert moves the named twin
+            other = next(c for c in st.args["candidates"] if c != st.args["obj"])
+            start = cubes[other].clone()
+            roll = env.rollout(200, expert, tensordict=td, auto_reset=False, break_when_any_done=True)
+            assert roll["next", "success"].reshape(-1)[-1], seed
+            assert float((u.cubes[other].pose.p[0, :2] - start).norm()) < 0.01
+    assert ambiguous >= 10
+
+
 def test_hidden_at_last_subtask_three_view(cached_env):
     """At the last sub-task the cube is invisible in every view and the render does not depend on
     which bin holds it: moving the cube to the other bin leaves every image unchanged."""

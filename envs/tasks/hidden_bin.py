@@ -17,7 +17,8 @@ per reset ``options={"num_subtasks": k}``):
 2. ``pick_place`` (sub-tasks 2 .. n-1): "put the <colour> cube on the <colour> marker", moving
    distractor cubes onto flat visual-only markers (cycling through the distractors; a cube may be
    moved again to another free marker). Distractor cubes share colours (two of three are
-   identical); any cube of the named colour on the named marker completes the sub-task.
+   identical); any cube of the named colour on the named marker completes the sub-task. Of two
+   identical cubes the expert moves (and the privileged target names) the one nearer to the marker.
 3. ``touch_lid`` (sub-task n): "touch the lid of the bin that holds the <colour> cube" (the same
    text whichever bin it is).
 
@@ -202,8 +203,12 @@ class HiddenBinEnv(GMTaskEnv):
                     return bins, np.array(points)
         raise RuntimeError("GM-HiddenBin-v1: could not sample a layout")
 
-    def _plan(self, rng: np.random.RandomState, n_sub: int, env: int):
-        """Colours, bin choice and the sub-task list of one env."""
+    def _plan(self, rng: np.random.RandomState, n_sub: int, points: np.ndarray):
+        """Colours, bin choice and the sub-task list of one env.
+
+        ``points``: [1 + D + M, 2] the layout's cube then marker positions (``_sample_layout``).
+        """
+        marker_xy = points[1 + NUM_DISTRACTORS :]
         names = list(COLOUR_NAMES)
         cube_c = names[rng.randint(len(names))]
         rest = [c for c in names if c != cube_c]
@@ -221,19 +226,26 @@ class HiddenBinEnv(GMTaskEnv):
             )
         ]
         on_marker = {}  # distractor k -> marker index it rests on
+        xy = {k: points[1 + k] for k in range(NUM_DISTRACTORS)}  # planned distractor positions
         order = list(rng.permutation(NUM_DISTRACTORS))
         for s in range(n_sub - 2):
             k = int(order[s % NUM_DISTRACTORS])
             occupied = set(on_marker.values())
             free = [m for m in range(NUM_MARKERS) if m not in occupied]
             m = int(free[rng.randint(len(free))])
+            twins = [j for j in range(NUM_DISTRACTORS) if distractor_c[j] == distractor_c[k]]
+            # Any cube of the named colour completes the sub-task, but the expert (and the
+            # privileged target a policy learns to point at) must commit to one that the images
+            # identify: of two identical cubes, the one nearer to the marker. An arbitrary pick
+            # would teach a regressor the midpoint of the two.
+            k = min(twins, key=lambda j: float(np.linalg.norm(xy[j] - marker_xy[m])))
             on_marker[k] = m
-            candidates = [1 + j for j in range(NUM_DISTRACTORS) if distractor_c[j] == distractor_c[k]]
+            xy[k] = marker_xy[m]
             plan.append(
                 SubTask(
                     "pick_place",
                     f"put the {distractor_c[k]} cube on the {marker_c[m]} marker",
-                    dict(obj=1 + k, candidates=candidates, marker=m),
+                    dict(obj=1 + k, candidates=[1 + j for j in twins], marker=m),
                 )
             )
         plan.append(
@@ -258,7 +270,7 @@ class HiddenBinEnv(GMTaskEnv):
             for i in idx:
                 rng = self._batched_episode_rng[i]
                 b, pts = self._sample_layout(rng)
-                plan, colours, target_bin = self._plan(rng, n_sub, i)
+                plan, colours, target_bin = self._plan(rng, n_sub, pts)
                 yaws.append(rng.uniform(-CUBE_YAW, CUBE_YAW, size=1 + NUM_DISTRACTORS))
                 plans.append(plan)
                 bins.append(b)
