@@ -157,6 +157,17 @@ def test_kill_leaves_no_partial_episode_and_rerun_completes_the_rest(tmp_path, m
     assert collect(root, 3, **kw)["attempted"] == 0
     with pytest.raises(ValueError, match="different config"):
         collect(root, 3, cameras="single", **kw)
+    # a task or expert revision change (what a seed's episode asks for or records) refuses to resume,
+    # and a dataset from before revisions were recorded counts as revision 1
+    info = json.loads((root / "dataset.json").read_text())
+    assert info["config"]["revision"] == demos.revisions(info["config"]["env_id"])
+    monkeypatch.setattr(demos, "revisions", lambda env_id: {"task": 99, "expert": 1})
+    with pytest.raises(ValueError, match="revision"):
+        collect(root, 3, **kw)
+    del info["config"]["revision"]
+    (root / "dataset.json").write_text(json.dumps(info))
+    monkeypatch.setattr(demos, "revisions", lambda env_id: {"task": 1, "expert": 1})
+    assert collect(root, 3, **kw)["attempted"] == 0
 
 
 def test_corrupted_file_is_detected(dataset, tmp_path):

@@ -29,6 +29,7 @@ class ScriptedExpert(TensorDictModuleBase):
 
     in_keys: list = []
     out_keys = ["action"]
+    revision = 1  # bumped when the expert's trajectories change (recorded by datasets, like the task's)
 
     def act(self, td: TensorDictBase) -> torch.Tensor:
         raise NotImplementedError

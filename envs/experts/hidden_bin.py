@@ -65,9 +65,12 @@ class HiddenBinExpert(ScriptedExpert):
         ("privileged", "target_placed"),
     ]
 
+    revision = 2  # 2: descent funnels and the release rule (1: waypoints)
+
     def __init__(self, funnel: bool = True):
         super().__init__()
         self.funnel = funnel
+        self.revision = 2 if funnel else 1
 
     def act(self, td):
         kind = td.get(("privileged", "subtask_kind")).reshape(-1)

@@ -60,6 +60,9 @@ class GMTaskEnv(BaseEnv):
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
     agent: Panda
     gm_background_actors = ("ground", "table-workspace")
+    # Bumped whenever a change alters what an episode of a given seed asks for or records (layout,
+    # plan, targets); datasets store it, so a resumed collection cannot mix two revisions.
+    revision = 1
 
     def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, **kwargs):
         self.robot_init_qpos_noise = robot_init_qpos_noise

@@ -141,6 +141,8 @@ def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
 
 @register_env("GM-HiddenBin-v1", max_episode_steps=600)
 class HiddenBinEnv(GMTaskEnv):
+    revision = 2  # 2: pick_place targets the twin nearer to the marker (1: an arbitrary one)
+
     def __init__(self, *args, num_subtasks: int = 3, **kwargs):
         self.default_num_subtasks = self._check_num_subtasks(num_subtasks)
         super().__init__(*args, **kwargs)

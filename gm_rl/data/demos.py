@@ -478,8 +478,22 @@ class _DecodeSample:
 
 
 # ---------------------------------------------------------------------------- collection
-CONFIG_KEYS = ("env_id", "cameras", "image_size", "seed", "num_subtasks", "only_success", "max_episode_steps", "control_mode")
+CONFIG_KEYS = ("env_id", "cameras", "image_size", "seed", "num_subtasks", "only_success", "max_episode_steps", "control_mode",
+               "revision")
 """dataset.json fields a rerun must match (so a resumed dataset is one consistent collection)."""
+
+
+def revisions(env_id: str) -> dict:
+    """{"task": r, "expert": r}: the revisions (``GMTaskEnv.revision``, ``ScriptedExpert.revision``) of
+    ``env_id``'s registered task and expert (1 where either is not a GM class). A dataset records them,
+    and one collected before ``revision`` existed counts as ``{"task": 1, "expert": 1}``."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from gm_rl.envs.experts import EXPERTS
+
+    task = REGISTERED_ENVS[env_id].cls if env_id in REGISTERED_ENVS else None
+    expert = EXPERTS.get(env_id)
+    return {"task": int(getattr(task, "revision", 1)), "expert": int(getattr(expert, "revision", 1))}
 
 
 def schedule(num_subtasks, index: int):
@@ -602,6 +616,7 @@ def _open_dataset(config: dict) -> dict:
     mine["image_size"] = list(mine["image_size"]) if not isinstance(mine["image_size"], int) else mine["image_size"]
     if path.exists():
         info = json.loads(path.read_text())
+        info["config"].setdefault("revision", {"task": 1, "expert": 1})
         clash = {k: (info["config"].get(k), v) for k, v in mine.items() if info["config"].get(k) != v}
         if clash:
             raise ValueError(f"{root} was collected with a different config (existing, requested): {clash}; use another --out")
@@ -775,7 +790,7 @@ def collect_demos(out, env_id: str, episodes: int, *, num_subtasks=None, cameras
     """
     config = dict(out=str(out), env_id=env_id, num_subtasks=num_subtasks, cameras=cameras, image_size=image_size,
                   seed=seed, only_success=only_success, max_episode_steps=max_episode_steps, control_mode=control_mode,
-                  policy_factory=policy_factory, env_kwargs=env_kwargs, label_key=label_key)
+                  policy_factory=policy_factory, env_kwargs=env_kwargs, label_key=label_key, revision=revisions(env_id))
     start = time.time()
     info = _open_dataset(config)
     remove_stale_temp(out)
