@@ -23,6 +23,8 @@ therefore equals a single process's on the global batch, up to float summation o
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.distributed as dist
 from tensordict import TensorDictBase
@@ -47,6 +49,22 @@ from gm_rl.policy import find_module
 OBS_KEEP = [("obs", "rgb"), ("obs", "depth"), ("obs", "intrinsics"), ("obs", "cam2world"), ("obs", "proprio")]
 TASK_KEEP = [("task", "subtask"), ("task", "subtask_done")]
 TARGET_KEYS = [("privileged", "target_pose"), ("privileged", "goal_pos")]  # L_target's labels, where a task has them
+
+
+LR_SCHEDULES = ("constant", "cosine")
+
+
+def learning_rate(base: float, iteration: int, total: int, schedule: str = "constant", final: float = 0.05) -> float:
+    """The learning rate of optimiser step ``iteration`` (0-based) of ``total``: ``base`` throughout
+    ("constant"), or a half cosine from ``base`` down to ``final * base`` at the last step ("cosine",
+    Loshchilov & Hutter 2017, without restarts). A pure function of the iteration, so a resumed run
+    needs no scheduler state."""
+    if schedule not in LR_SCHEDULES:
+        raise ValueError(f"lr schedule must be one of {LR_SCHEDULES}, got {schedule!r}")
+    if schedule == "constant" or total <= 1:
+        return base
+    progress = min(max(iteration, 0), total - 1) / (total - 1)
+    return base * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
 def action_chunks(actions: torch.Tensor, horizon: int):

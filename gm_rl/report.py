@@ -15,12 +15,14 @@ LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target", "prio
 
 
 def write_csv(path, rows: list) -> None:
-    """All rows (dicts with the same keys) to ``path`` atomically."""
+    """All rows (dicts) to ``path`` atomically; columns are the union of their keys in first-seen
+    order (a run resumed by a newer recipe may log more fields), blank where a row lacks one."""
     if not rows:
         return
+    fields = list(dict.fromkeys(k for row in rows for k in row))
     tmp = f"{path}.tmp"
     with open(tmp, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(f, fieldnames=fields, restval="")
         writer.writeheader()
         writer.writerows(rows)
     os.replace(tmp, path)

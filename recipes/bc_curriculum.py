@@ -59,6 +59,7 @@ class Args:
     batch_episodes: int = 4
     tbptt: int = 8
     lr: float = 1e-3
+    lr_schedule: str = "constant"  # constant | cosine (down to 5% of --lr at the last iteration, both phases together)
     weight_decay: float = 1e-4
     seed: int = 0
     device: str = "cpu"  # training device ("cuda": one GPU per rank under torchrun); evaluation runs on the CPU
@@ -153,7 +154,7 @@ def main(argv=None):
     import torch
     from tqdm import tqdm
 
-    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers, sample_steps
+    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers, learning_rate, sample_steps
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict
     from gm_rl.data import DemoDataset, collect_demos
@@ -165,6 +166,7 @@ def main(argv=None):
     for flag, value in (("--batch-episodes", args.batch_episodes), ("--pretrain-batch", args.pretrain_batch)):
         if value % world:
             raise ValueError(f"{flag} {value} is the global batch: it must be a multiple of the world size {world}")
+    learning_rate(args.lr, 0, 1, args.lr_schedule)  # an unknown --lr-schedule fails before any caching
     run = Path(args.out) / args.run_name
     run.mkdir(parents=True, exist_ok=True)
     cfg = recipe_config(args)
@@ -237,6 +239,9 @@ def main(argv=None):
         # batch choice and diffusion noise depend only on (seed, iteration): a resumed run repeats them
         iter_seed = args.seed * 1_000_003 + it
         torch.manual_seed(iter_seed)
+        lr = learning_rate(args.lr, it, total, args.lr_schedule)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         policy.train()
         if it < args.pretrain_iterations:  # phase 1: shuffled single steps, empty memory
             stage = 0
@@ -249,7 +254,7 @@ def main(argv=None):
             rng = random.Random(iter_seed)
             batch = collate([episodes[i] for i in rng.choices(pool, k=args.batch_episodes)])
             losses, steps = trainer.step(batch), int(batch.get("mask").sum())
-        row = dict(iteration=it + 1, stage=stage, steps=steps, **losses)
+        row = dict(iteration=it + 1, stage=stage, steps=steps, lr=lr, **losses)
         history.append(row)
         bar.set_postfix(loss=f"{losses['loss']:.3f}", act=f"{losses['action']:.3f}", k=stage)
         if logger is not None:

@@ -42,6 +42,21 @@ def test_tiny_end_to_end_run_and_resume(tmp_path):
         recipe.main(common + ["--iterations", "3", "--set", "policy.target_head=mlp"])
 
 
+def test_learning_rate_schedules_and_mixed_csv_rows(tmp_path):
+    from gm_rl.bc import learning_rate
+    from gm_rl.report import write_csv
+
+    assert [learning_rate(1e-3, i, 5) for i in range(5)] == [1e-3] * 5
+    cos = [learning_rate(1e-3, i, 5, "cosine") for i in range(5)]
+    assert cos[0] == pytest.approx(1e-3) and cos[-1] == pytest.approx(5e-5) and cos[2] == pytest.approx(5.25e-4)
+    assert all(a > b for a, b in zip(cos, cos[1:]))
+    with pytest.raises(ValueError, match="lr schedule must be one of"):
+        learning_rate(1e-3, 0, 5, "linear")
+    # a run resumed by a newer recipe logs a column its old rows lack
+    write_csv(tmp_path / "m.csv", [dict(iteration=1, loss=0.5), dict(iteration=2, lr=1e-3, loss=0.4)])
+    assert (tmp_path / "m.csv").read_text().splitlines() == ["iteration,loss,lr", "1,0.5,", "2,0.4,0.001"]
+
+
 def test_curriculum_stages():
     recipe = load_recipe()
     stages = [recipe.curriculum_stage("2:0.5,5:0.25,10:0.25", i, 8) for i in range(8)]
