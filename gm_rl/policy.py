@@ -113,7 +113,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                          f"{p.lambda_target}, {p.memory_type!r})")
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
-    ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau)] if pointer else []) + [
+    ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
+                        relation=p.pointer_relation)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([PointerActionPrior(d, action_dim=p.action_dim)] if prior else []) + [
@@ -146,7 +147,10 @@ def init_from_checkpoint(policy: TensorDictSequential, checkpoint: str) -> list:
     """Load a BC checkpoint's weights into ``policy`` module by module, matched by class in order, so a
     policy with modules the checkpoint predates (e.g. ``PointerActionPrior``) starts from it. The
     checkpoint's own policy is rebuilt from its stored config first (``load_policy``), which makes a
-    shape mismatch an error naming the module; weights are copied onto ``policy``'s device. Returns the names of ``policy``'s modules that kept their initialisation."""
+    shape mismatch an error naming the module; weights are copied onto ``policy``'s device. Parameters
+    a module has and the checkpoint's lacks (a sub-module added by a config switch, e.g. the pointer's
+    ``relation``) keep their initialisation; parameters only the checkpoint has are an error. Returns the
+    names of the modules and sub-modules (``TargetPointer.relation``) that kept their initialisation."""
     pool = list(load_policy(checkpoint)[0].module)
     fresh = []
     for module in policy.module:
@@ -156,9 +160,12 @@ def init_from_checkpoint(policy: TensorDictSequential, checkpoint: str) -> list:
             continue
         pool.remove(match)
         try:
-            module.load_state_dict(match.state_dict())
+            missing, unexpected = module.load_state_dict(match.state_dict(), strict=False)
+            if unexpected:
+                raise RuntimeError(f"parameters this policy lacks: {unexpected}")
         except RuntimeError as err:
             raise ValueError(f"{checkpoint}: its {type(module).__name__} does not fit this policy's: {err}") from err
+        fresh += sorted({f"{type(module).__name__}.{key.split('.')[0]}" for key in missing})
     return fresh
 
 

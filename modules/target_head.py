@@ -104,6 +104,11 @@ class TargetPointer(TensorDictModuleBase):
     the object pointer is also told which token it should choose (``target_slot``, from the
     privileged body labels; ``pointer_loss``), which turns the selection into a classification.
 
+    ``relation=True`` (``PolicyConfig.pointer_relation``): the object keys also see each token's xy
+    distance to the goal the pointer chose (``_goal_distance``). Looks alone cannot tell two
+    identical cubes apart, and GM-HiddenBin-v1's pick_place names the one nearer to the marker; a
+    distance to the goal is relational, so it does not bring back the memorised absolute layout.
+
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
     [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
@@ -112,7 +117,8 @@ class TargetPointer(TensorDictModuleBase):
 
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
 
-    def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask")):
+    def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
+                 relation: bool = False):
         super().__init__()
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
@@ -126,6 +132,12 @@ class TargetPointer(TensorDictModuleBase):
         nn.init.zeros_(self.correction.weight)
         nn.init.zeros_(self.correction.bias)
         self.embed = nn.Sequential(nn.Linear(6 * 9, dim), nn.ReLU(), nn.Linear(dim, dim))
+        self.relation = None
+        if relation:
+            # zero-initialised: a pointer built with it starts as the appearance-only one
+            self.relation = nn.Sequential(nn.Linear(9, dim), nn.ReLU(), nn.Linear(dim, dim))
+            nn.init.zeros_(self.relation[-1].weight)
+            nn.init.zeros_(self.relation[-1].bias)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -140,9 +152,12 @@ class TargetPointer(TensorDictModuleBase):
         colour = pool_objects(tensordict.get(("live", "color")), tensordict.get(("live", "group")), n)  # [B,N_o,3]
         count = tensordict.get(("objects", "count")).to(tokens.dtype).reshape(b, n, 1)
         looks = self.appearance(torch.cat([colour, centroid[..., 2:] * 10, (count + 1).log() / 5], -1))
-        keys = torch.stack([looks, self.key(tokens)], 1)  # [B,2,N_o,d]: object by looks, goal by the full token
-        queries = self.query(cond).view(b, 2, 1, d)
-        logits = (queries * keys).sum(-1) / d ** 0.5  # [B,2,N_o]
+        queries = self.query(cond).view(b, 2, d)
+        goal_logits = (queries[:, 1:] * self.key(tokens)).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
+        goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
+        if self.relation is not None:
+            looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))
+        logits = torch.stack([(queries[:, :1] * looks).sum(-1) / d ** 0.5, goal_logits], 1)  # [B,2,N_o]
         logits = logits.masked_fill(~mask.unsqueeze(1), -1e9)
         attention = logits.softmax(-1)
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
@@ -152,3 +167,11 @@ class TargetPointer(TensorDictModuleBase):
         tensordict.set(("policy", "target_attention"), attention)
         tensordict.set(("policy", "z_target"), self.embed(features).unsqueeze(1))
         return tensordict
+
+    @staticmethod
+    def _goal_distance(goal_attention: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:
+        """Each token's xy distance to the goal the pointer chose: goal_attention [B,N_o], centroid
+        [B,N_o,3] metres -> [B,N_o,1] in 0.1 m units. The goal estimate is detached: the object
+        choice adapts to the goal, not the goal to the object."""
+        goal = (goal_attention.detach().unsqueeze(-1) * centroid).sum(1, keepdim=True)  # [B,1,3]
+        return ((centroid - goal)[..., :2].norm(dim=-1, keepdim=True) / UNIT).clamp(max=CLIP)

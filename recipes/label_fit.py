@@ -80,10 +80,14 @@ def main(args):
         print(f"  {name:32s} steps {int(m.sum()):6d}  mean |error| {error[m].mean(0).numpy().round(3)}  "
               f"label mean {cat['label'][m].mean(0).numpy().round(2)}  predicted mean {cat['predicted'][m].mean(0).numpy().round(2)}")
     if "pointer" in cat:
-        print("pointer's TCP-to-object error (cm) per sub-task kind:")
+        print("pointer's TCP-to-object error (cm) per sub-task kind, all steps / before the grasp / grasped:")
         for kind in cat["kind"].unique().tolist():
-            err = cat["pointer"][cat["kind"] == kind]
-            print(f"  kind {kind}: steps {err.numel():6d}  median {err.median().item():5.1f}  share over 5 cm {(err > 5).float().mean().item():.2f}")
+            parts = []
+            for m in (cat["kind"] == kind, (cat["kind"] == kind) & ~cat["grasped"], (cat["kind"] == kind) & cat["grasped"]):
+                err = cat["pointer"][m]
+                parts.append(f"steps {err.numel():5d} median {err.median().item():5.1f} over 5 cm {(err > 5).float().mean().item():.2f}"
+                             if err.numel() else "no steps")
+            print(f"  kind {kind}: " + "  |  ".join(parts))
 
 
 if __name__ == "__main__":

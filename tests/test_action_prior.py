@@ -106,6 +106,15 @@ def test_a_policy_with_a_prior_starts_from_a_checkpoint_without_one(tmp_path):
     wider = make_policy(cfg.replace(**{"uma.llm_dim": 32}))
     with pytest.raises(ValueError, match="does not fit"):
         init_from_checkpoint(wider, str(tmp_path / "c.pt"))
+    # a sub-module a config switch adds keeps its init; the rest of its module loads
+    related = make_policy(cfg.replace(**{"policy.pointer_relation": True}))
+    assert init_from_checkpoint(related, str(tmp_path / "c.pt")) == ["TargetPointer.relation"]
+    from gm_rl.modules.target_head import TargetPointer
+    torch.testing.assert_close(find_module(related, TargetPointer).query.weight, find_module(source, TargetPointer).query.weight)
+    save_checkpoint(dict(policy=related.state_dict(), config=as_dict(cfg.replace(**{"policy.pointer_relation": True}))),
+                    str(tmp_path / "r.pt"))
+    with pytest.raises(ValueError, match="parameters this policy lacks"):  # the other way round is refused
+        init_from_checkpoint(source, str(tmp_path / "r.pt"))
 
 
 def test_dagger_rollouts_take_the_training_overrides():

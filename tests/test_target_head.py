@@ -50,6 +50,66 @@ def test_pointer_offsets_follow_the_chosen_token_and_the_loss_rewards_the_right_
                                pointer_loss(pred, label, right, torch.tensor([-1]), mask))
 
 
+def _twin_scenes(b: int, generator: torch.Generator):
+    """b scenes of 3 tokens: two identical-looking cubes (0, 1) and a distinct marker (2) with a
+    distinctive q_obs, placed at random; the label is the cube nearer to the marker."""
+    from tensordict import TensorDict
+
+    centroid = torch.rand(b, 3, 3, generator=generator) * 0.5
+    centroid[..., 2] = 0.02
+    q_obs = torch.zeros(b, 3, 16)
+    q_obs[:, 2, 0] = 3.0  # the marker, findable by the goal pointer's full-token key
+    color = torch.tensor([0.9, 0.1, 0.1]).repeat(b, 6, 1)
+    color[:, 4:] = torch.tensor([0.1, 0.9, 0.1])
+    td = TensorDict({
+        ("uma", "q_obs"): q_obs, ("objects", "centroid"): centroid,
+        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
+        ("live", "color"): color, ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.ones(b, 8),
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+    }, [b])
+    near = (centroid[:, :2, :2] - centroid[:, 2:, :2]).norm(dim=-1).argmin(-1)
+    return td, near
+
+
+def test_pointer_relation_tells_identical_cubes_apart_by_their_distance_to_the_goal():
+    """Looks alone cannot choose between two identical cubes; with ``relation=True`` the object keys
+    see each token's distance to the chosen goal and learn "the one nearer to the marker"."""
+    accuracy = {}
+    for relation in (False, True):
+        torch.manual_seed(0)
+        pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"),
+                                relation=relation)
+        optimizer = torch.optim.Adam(pointer.parameters(), lr=1e-2)
+        generator = torch.Generator().manual_seed(0)
+        for _ in range(300):
+            td, near = _twin_scenes(64, generator)
+            att = pointer(td)["policy", "target_attention"]
+            goal = torch.full_like(near, 2)
+            loss = -(att[:, 0].gather(1, near[:, None]) + 1e-6).log().mean() - (att[:, 1, 2] + 1e-6).log().mean()
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+        td, near = _twin_scenes(512, torch.Generator().manual_seed(1))
+        with torch.no_grad():
+            att = pointer(td)["policy", "target_attention"]
+        assert (att[:, 1].argmax(-1) == goal[0]).all()  # the goal is found either way
+        accuracy[relation] = float((att[:, 0, :2].argmax(-1) == near).float().mean())
+    assert accuracy[False] < 0.7 and accuracy[True] > 0.9, accuracy
+
+
+def test_pointer_relation_starts_as_the_appearance_only_pointer():
+    torch.manual_seed(0)
+    plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
+    torch.manual_seed(0)
+    related = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), relation=True)
+    related.load_state_dict(plain.state_dict(), strict=False)
+    td, _ = _twin_scenes(4, torch.Generator().manual_seed(0))
+    a, b = plain(td.clone()), related(td.clone())
+    for key in (("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")):
+        torch.testing.assert_close(a[key], b[key])
+
+
 def test_make_policy_picks_the_grounding_head():
     from gm_rl.config import get_config
     from gm_rl.modules.target_head import TargetHead
