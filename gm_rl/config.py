@@ -116,6 +116,7 @@ class PolicyConfig:
     target_head: str = "pointer"  # "pointer": TargetPointer over object tokens | "mlp": TargetHead on the context
     # (memory_type="token2d" has no object tokens: it always gets the "mlp" head)
     pointer_relation: bool = False  # the object pointer's keys also see each token's distance to the chosen goal
+    pointer_goal_looks: bool = False  # the goal pointer's keys also see the tokens' looks (a marker named by colour)
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")

@@ -114,7 +114,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
-                        relation=p.pointer_relation)] if pointer else []) + [
+                        relation=p.pointer_relation, goal_looks=p.pointer_goal_looks)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([PointerActionPrior(d, action_dim=p.action_dim)] if prior else []) + [

@@ -58,10 +58,12 @@ def plot_learning_curves(history: list, path: Path) -> Path:
     fig, axes = plt.subplots(1, len(LOSS_KEYS), figsize=(3.2 * len(LOSS_KEYS), 2.8))
     its = [r["iteration"] for r in history]
     for ax, key in zip(axes, LOSS_KEYS):
-        ax.plot(its, [r.get(key, float("nan")) for r in history], lw=0.8)
+        values = [r.get(key, float("nan")) for r in history]
+        ax.plot(its, values, lw=0.8)
         ax.set_title(key)
         ax.set_xlabel("iteration")
-        ax.set_yscale("log")
+        if any(v > 0 for v in values):  # a term that is zero throughout (e.g. memory terms in single steps) stays linear
+            ax.set_yscale("log")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -108,6 +108,8 @@ class TargetPointer(TensorDictModuleBase):
     distance to the goal the pointer chose (``_goal_distance``). Looks alone cannot tell two
     identical cubes apart, and GM-HiddenBin-v1's pick_place names the one nearer to the marker; a
     distance to the goal is relational, so it does not bring back the memorised absolute layout.
+    ``goal_looks=True`` (``PolicyConfig.pointer_goal_looks``) adds the same appearance features to
+    the goal keys, which otherwise see only the UMA token: pick_place names its marker by colour.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
@@ -118,7 +120,7 @@ class TargetPointer(TensorDictModuleBase):
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 relation: bool = False):
+                 relation: bool = False, goal_looks: bool = False):
         super().__init__()
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
@@ -138,6 +140,11 @@ class TargetPointer(TensorDictModuleBase):
             self.relation = nn.Sequential(nn.Linear(9, dim), nn.ReLU(), nn.Linear(dim, dim))
             nn.init.zeros_(self.relation[-1].weight)
             nn.init.zeros_(self.relation[-1].bias)
+        self.goal_looks = None
+        if goal_looks:  # zero-initialised too
+            self.goal_looks = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
+            nn.init.zeros_(self.goal_looks[-1].weight)
+            nn.init.zeros_(self.goal_looks[-1].bias)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -151,9 +158,13 @@ class TargetPointer(TensorDictModuleBase):
         b, n, d = tokens.shape
         colour = pool_objects(tensordict.get(("live", "color")), tensordict.get(("live", "group")), n)  # [B,N_o,3]
         count = tensordict.get(("objects", "count")).to(tokens.dtype).reshape(b, n, 1)
-        looks = self.appearance(torch.cat([colour, centroid[..., 2:] * 10, (count + 1).log() / 5], -1))
+        appearance = torch.cat([colour, centroid[..., 2:] * 10, (count + 1).log() / 5], -1)
+        looks = self.appearance(appearance)
         queries = self.query(cond).view(b, 2, d)
-        goal_logits = (queries[:, 1:] * self.key(tokens)).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
+        goal_keys = self.key(tokens)
+        if self.goal_looks is not None:
+            goal_keys = goal_keys + self.goal_looks(appearance)
+        goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
         goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
         if self.relation is not None:
             looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))

@@ -46,7 +46,8 @@ def main(args):
     indices = indices[:args.max_episodes] if args.max_episodes else indices
     cached = cache_dataset(dataset, policy, indices, relabel=args.relabel)
     trainer = SequenceBC(policy, optimizer=None)
-    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": [], "pointer": [], "kind": []}
+    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": [], "pointer": [], "goal": [],
+            "kind": []}
     with torch.no_grad():
         for i, episode in zip(indices, cached):
             td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
@@ -62,7 +63,9 @@ def main(args):
             raw = dataset.episode(i)
             grasped = raw.get(("privileged", "is_grasped")).reshape(-1).bool()
             if ("policy", "target_offset") in td.keys(True):  # the pointer's prediction, 0.1 m units -> cm
-                rows["pointer"].append((td.get(("policy", "target_offset"))[:, :3] - offset[:, :3]).norm(dim=-1) * 10)
+                pred = td.get(("policy", "target_offset"))
+                rows["pointer"].append((pred[:, :3] - offset[:, :3]).norm(dim=-1) * 10)
+                rows["goal"].append((pred[:, 3:] - offset[:, 3:]).norm(dim=-1) * 10)
                 rows["kind"].append(raw.get(("privileged", "subtask_kind")).reshape(-1))
             near = rel[:, :2].norm(dim=-1)
             carry = grasped & (episode.get(("task", "subtask")).reshape(-1) == 0) & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
@@ -80,14 +83,15 @@ def main(args):
         print(f"  {name:32s} steps {int(m.sum()):6d}  mean |error| {error[m].mean(0).numpy().round(3)}  "
               f"label mean {cat['label'][m].mean(0).numpy().round(2)}  predicted mean {cat['predicted'][m].mean(0).numpy().round(2)}")
     if "pointer" in cat:
-        print("pointer's TCP-to-object error (cm) per sub-task kind, all steps / before the grasp / grasped:")
-        for kind in cat["kind"].unique().tolist():
-            parts = []
-            for m in (cat["kind"] == kind, (cat["kind"] == kind) & ~cat["grasped"], (cat["kind"] == kind) & cat["grasped"]):
-                err = cat["pointer"][m]
-                parts.append(f"steps {err.numel():5d} median {err.median().item():5.1f} over 5 cm {(err > 5).float().mean().item():.2f}"
-                             if err.numel() else "no steps")
-            print(f"  kind {kind}: " + "  |  ".join(parts))
+        for target, name in (("pointer", "object"), ("goal", "goal")):
+            print(f"pointer's TCP-to-{name} error (cm) per sub-task kind, all steps / before the grasp / grasped:")
+            for kind in cat["kind"].unique().tolist():
+                parts = []
+                for m in (cat["kind"] == kind, (cat["kind"] == kind) & ~cat["grasped"], (cat["kind"] == kind) & cat["grasped"]):
+                    err = cat[target][m]
+                    parts.append(f"steps {err.numel():5d} median {err.median().item():5.1f} over 5 cm "
+                                 f"{(err > 5).float().mean().item():.2f}" if err.numel() else "no steps")
+                print(f"  kind {kind}: " + "  |  ".join(parts))
 
 
 if __name__ == "__main__":

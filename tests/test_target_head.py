@@ -102,7 +102,8 @@ def test_pointer_relation_starts_as_the_appearance_only_pointer():
     torch.manual_seed(0)
     plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
     torch.manual_seed(0)
-    related = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), relation=True)
+    related = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), relation=True,
+                            goal_looks=True)
     related.load_state_dict(plain.state_dict(), strict=False)
     td, _ = _twin_scenes(4, torch.Generator().manual_seed(0))
     a, b = plain(td.clone()), related(td.clone())
