@@ -59,6 +59,15 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
 
 
+def _zero_mlp(width: int, dim: int) -> nn.Sequential:
+    """A 2-layer MLP [..., width] -> [..., dim] whose output layer starts at zero: a term added to a
+    pointer's keys through it leaves a loaded pointer's choices unchanged until it is trained."""
+    mlp = nn.Sequential(nn.Linear(width, dim), nn.ReLU(), nn.Linear(dim, dim))
+    nn.init.zeros_(mlp[-1].weight)
+    nn.init.zeros_(mlp[-1].bias)
+    return mlp
+
+
 class TargetHead(TensorDictModuleBase):
     in_keys = [("policy", "context")]
     out_keys = [("policy", "target_offset")]
@@ -134,17 +143,8 @@ class TargetPointer(TensorDictModuleBase):
         nn.init.zeros_(self.correction.weight)
         nn.init.zeros_(self.correction.bias)
         self.embed = nn.Sequential(nn.Linear(6 * 9, dim), nn.ReLU(), nn.Linear(dim, dim))
-        self.relation = None
-        if relation:
-            # zero-initialised: a pointer built with it starts as the appearance-only one
-            self.relation = nn.Sequential(nn.Linear(9, dim), nn.ReLU(), nn.Linear(dim, dim))
-            nn.init.zeros_(self.relation[-1].weight)
-            nn.init.zeros_(self.relation[-1].bias)
-        self.goal_looks = None
-        if goal_looks:  # zero-initialised too
-            self.goal_looks = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
-            nn.init.zeros_(self.goal_looks[-1].weight)
-            nn.init.zeros_(self.goal_looks[-1].bias)
+        self.relation = _zero_mlp(9, dim) if relation else None
+        self.goal_looks = _zero_mlp(5, dim) if goal_looks else None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -168,9 +168,8 @@ class TargetPointer(TensorDictModuleBase):
         goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
         if self.relation is not None:
             looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))
-        logits = torch.stack([(queries[:, :1] * looks).sum(-1) / d ** 0.5, goal_logits], 1)  # [B,2,N_o]
-        logits = logits.masked_fill(~mask.unsqueeze(1), -1e9)
-        attention = logits.softmax(-1)
+        object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5
+        attention = torch.stack([object_logits.masked_fill(~mask, -1e9).softmax(-1), goal_attention], 1)  # [B,2,N_o]
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
         offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
         features = fourier(offset)
