@@ -140,12 +140,16 @@ class SequenceBC:
     window) and ``single_step(batch [B])`` (shuffled single steps); each returns a dict of mean losses.
 
     Under an initialised ``torch.distributed`` process group, ``step`` takes the *global* batch
-    (the same on every rank) and trains on this rank's shard (module docstring)."""
+    (the same on every rank) and trains on this rank's shard (module docstring).
 
-    def __init__(self, policy, optimizer, tbptt: int = 16, grad_clip: float = 1.0):
+    ``memory_only``: run only the read queries and the memory (UMA + writer) and train on the
+    memory terms alone (L_update, L_temporal, L_insert; ``recipes/memory_fit.py``): the write stream
+    learns to track the scene before, and without, any action loss."""
+
+    def __init__(self, policy, optimizer, tbptt: int = 16, grad_clip: float = 1.0, memory_only: bool = False):
         cfg = policy.config
         self.cfg, self.policy, self.optimizer = cfg, policy, optimizer
-        self.tbptt, self.grad_clip = tbptt, grad_clip
+        self.tbptt, self.grad_clip, self.memory_only = tbptt, grad_clip, memory_only
         self.rank, self.world = (dist.get_rank(), dist.get_world_size()) if _distributed() else (0, 1)
         self.device = next(policy.parameters()).device  # batches move here; the cache stays on the CPU
         self.read = find_module(policy, ReadQueries)
@@ -168,9 +172,9 @@ class SequenceBC:
 
     def forward_step(self, td: TensorDictBase) -> TensorDictBase:
         td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing of the policy's own tau
-        for module in self._in_policy_order(
-                self.read, self.memory, self.visual, self.proprio, self.backbone, self.completion, self.target,
-                self.prior):
+        rest = () if self.memory_only else (self.visual, self.proprio, self.backbone, self.completion, self.target,
+                                            self.prior)
+        for module in self._in_policy_order(self.read, self.memory, *rest):
             td = module(td)
         return td
 
@@ -178,7 +182,11 @@ class SequenceBC:
         """Losses of one time step [B] after ``forward_step``; returns (dict of scalars, committed memory)."""
         p = self.cfg.policy
         mask = td.get("mask")
-        parts = self._head_parts(td)
+        if self.memory_only:
+            zero = torch.zeros((), device=self.device)
+            parts = {k: (zero, zero) for k in LOSS_TERMS if k not in MEMORY_TERMS}
+        else:
+            parts = self._head_parts(td)
         written = td.get(("next", "memory"))
         if p.memory:
             write = write_due(td.get("step_count").reshape(-1), td.get(("task", "subtask_done")).reshape(-1).bool(), p.write_every)

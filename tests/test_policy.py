@@ -190,6 +190,28 @@ def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):
     assert loss() < before
 
 
+def test_memory_only_bc_trains_the_write_stream_alone(cfg):
+    """recipes/memory_fit.py's trainer: the memory terms fall on a sliding box, the heads stay as they were."""
+    from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
+
+    torch.manual_seed(0)
+    policy = make_policy(cfg.replace(**{"policy.lambda_insert": 1.0}))
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    batch = collate([cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)] * 2)
+    stream = [p for cls in (ReadQueries, GaussianMemory) for p in find_module(policy, cls).parameters()]
+    head = find_module(policy, DiffusionActionHead)
+    head_before = [p.detach().clone() for p in head.parameters()]
+    trainer = SequenceBC(policy, torch.optim.Adam(stream, lr=3e-3), tbptt=3, memory_only=True)
+    first = trainer.step(batch)
+    for _ in range(6):
+        last = trainer.step(batch)
+    assert first["action"] == first["complete"] == first["target"] == 0.0  # the heads never ran
+    memory_loss = lambda r: r["update"] + r["insert"]  # noqa: E731
+    assert memory_loss(last) < memory_loss(first)
+    assert all(torch.equal(a, b) for a, b in zip(head_before, head.parameters()))
+
+
 def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
     torch.manual_seed(0)
     policy = make_policy(cfg)
