@@ -46,6 +46,8 @@ class MemoryConfig:
     #   (the evidence gate reads w as the existence update does: times the slot's object size, MemoryWriter)
     soft_existence: bool = True  # False: no existence update (iv), no log(e) attention bias (ablation)
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
+    displacement: str = "centroid"  # "centroid": DESIGN section 5's centroid offset | "surface": nearest-neighbour
+    #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
     tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
@@ -164,6 +166,7 @@ PRESETS = {"tiny": Config, "paper": _paper}
 # their own through ``check_choice`` when they are built, ``check_variants`` checks them all at once.
 CHOICES = {
     "memory.eta_mode": ("mlp", "evidence"),
+    "memory.displacement": ("centroid", "surface"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),

@@ -5,7 +5,8 @@ From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
 (i)   evidence w_k = sum_j A_jk
 (ii)  soft-aggregated observation; the position update uses the centroid-offset form of DESIGN
       section 5 (each memory object moves rigidly by the matched displacement of its centroid),
-      or eq. (update) literally with ``MemoryConfig.literal_update``
+      or eq. (update) literally with ``MemoryConfig.literal_update``, or from the observed surface
+      with ``MemoryConfig.displacement="surface"`` (``ops.surface_displacement``, beyond the paper)
 (iii) eta_k = sigma(MLP_eta([h~_k; w_k; PE_T^rel(t_m, t)]))  (``MemoryConfig.eta_mode="mlp"``, the
       paper's "MLP-modulated eta"), or, for the ablation ladder, eta_k = sigma(a log(w_k + eps) + b)
       with learnable scalars a, b (``eta_mode="evidence"``, the paper's "learned eta" row: the gate
@@ -78,6 +79,7 @@ class MemoryWriter(nn.Module):
     def __init__(self, mem: MemoryConfig, obs_dim: int, time_dim: int, eta_hidden: int):
         super().__init__()
         check_choice("memory.eta_mode", mem.eta_mode)
+        check_choice("memory.displacement", mem.displacement)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -136,8 +138,12 @@ class MemoryWriter(nn.Module):
         evidence = w * object_sizes_of_slots(memory)  # the object's matched mass (module docstring)
         eta = self.gate(h_obs, w, time_features, evidence) * valid
 
-        anchor = memory.get("mean") if self.mem.literal_update else ops.object_centroid_of_slots(memory)
-        disp = ops.soft_displacement(match, obs_centroid, anchor, literal=self.mem.literal_update)
+        if self.mem.displacement == "surface":
+            token = torch.where(live.get("valid"), live.get("group"), torch.full_like(live.get("group"), -1))
+            disp = ops.surface_displacement(match, live.get("mean"), token, memory.get("mean"), ops.object_groups(memory)[0])
+        else:
+            anchor = memory.get("mean") if self.mem.literal_update else ops.object_centroid_of_slots(memory)
+            disp = ops.soft_displacement(match, obs_centroid, anchor, literal=self.mem.literal_update)
         updated = ops.update_positions(memory, disp, eta, t)
         if self.mem.soft_existence:
             existence = ops.update_existence(

@@ -23,6 +23,7 @@ from gm_rl.memory import (
     quat_to_rotmat,
     soft_aggregate,
     soft_displacement,
+    surface_displacement,
     update_existence,
     update_positions,
 )
@@ -446,3 +447,45 @@ def test_ops_support_extra_batch_dims():
     mem, _ = cap(mem, 3)
     assert (num_live(mem) == 3).all()
     check_memory(mem, spec)
+
+
+def _plane(n: int = 6, spacing: float = 0.02, z: float = 0.0) -> torch.Tensor:
+    """An n x n grid of points [n*n, 3] metres."""
+    g = torch.arange(n, dtype=torch.float32) * spacing
+    x, y = torch.meshgrid(g, g, indexing="ij")
+    return torch.stack([x.flatten(), y.flatten(), torch.full((n * n,), z)], -1)
+
+
+def test_surface_displacement_keeps_a_partly_hidden_body_and_follows_a_moved_one():
+    table, cube = _plane(6), _plane(3, 0.01, z=0.3)
+    mem = torch.cat([table, cube]).unsqueeze(0)  # [1, 45, 3]: object 0 the table, object 1 the cube
+    group = torch.cat([torch.zeros(36, dtype=torch.long), torch.ones(9, dtype=torch.long)]).unsqueeze(0)
+    shift = torch.tensor([0.004, -0.003, 0.002])  # less than half the cube's 1 cm spacing
+    seen_table = table[:18]  # the arm hides half of the table
+    live = torch.cat([seen_table, cube + shift]).unsqueeze(0)
+    token = torch.cat([torch.zeros(18, dtype=torch.long), torch.ones(9, dtype=torch.long)]).unsqueeze(0)
+    a = torch.zeros(1, 2, 45)
+    a[0, 0, :36], a[0, 1, 36:] = 1 / 36, 1 / 9  # token 0 matches the table, token 1 the cube
+    d = surface_displacement(a, live, token, mem, group)
+    assert d[0, :36].abs().max() < 1e-6  # the table stays where it is
+    torch.testing.assert_close(d[0, 36:], shift.expand(9, 3), atol=1e-5, rtol=0)  # the cube follows
+    # the centroid form drags the half-seen table by the change of its centroid (3 rows of 2 cm)
+    centroid = torch.stack([seen_table.mean(0), (cube + shift).mean(0)]).unsqueeze(0)
+    anchor = object_centroid_of_slots(TensorDict(
+        {"mean": mem, "object_id": group, "valid": torch.ones(1, 45, dtype=torch.bool)}, batch_size=[1]))
+    assert soft_displacement(a, centroid, anchor)[0, :36].norm(dim=-1).min() > 0.02
+
+
+def test_surface_displacement_is_zero_on_free_slots_and_without_a_match():
+    mem = _plane(3).unsqueeze(0)
+    group = torch.tensor([[0] * 5 + [-1] * 4])  # four free slots
+    live = (mem + 0.003)[:, :5]
+    token = torch.tensor([[0, 0, 0, -1, -1]])  # two live Gaussians belong to no token
+    a = torch.zeros(1, 1, 9)
+    a[0, 0, :5] = 0.2
+    d = surface_displacement(a, live, token, mem, group)
+    assert torch.all(d[0, 5:] == 0) and torch.isfinite(d).all()
+    assert torch.all(surface_displacement(torch.zeros_like(a), live, token, mem, group) == 0)
+    mem.requires_grad_(True)  # the memory means carry the gradient (L_update reaches them through d)
+    surface_displacement(a, live, token, mem, group).sum().backward()
+    assert mem.grad is not None and mem.grad.abs().sum() > 0

@@ -17,6 +17,7 @@ from .ops import (
     reset_slots,
     soft_aggregate,
     soft_displacement,
+    surface_displacement,
     update_existence,
     update_positions,
     where_batch,
@@ -62,4 +63,5 @@ __all__ = [
     "match_evidence",
     "soft_aggregate",
     "soft_displacement",
+    "surface_displacement",
 ]

@@ -409,6 +409,58 @@ def soft_displacement(
     return agg - anchor * (w / (w + eps))
 
 
+def surface_displacement(
+    a_match: torch.Tensor,
+    live_mean: torch.Tensor,
+    live_token: torch.Tensor,
+    memory_mean: torch.Tensor,
+    memory_group: torch.Tensor,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Displacement d_k from the observed surface instead of the observed centroid (beyond the paper).
+
+    The centroid form (:func:`soft_displacement`) moves a memory object by the change of its matched
+    token's centroid, which also changes when an occluder hides part of a body that did not move (the
+    table under the arm). Here each live Gaussian g of token j is paired with the nearest memory
+    Gaussian of object o, and delta_jo is the mean offset g - nn_o(g) over token j's Gaussians: a
+    static body seen partly gives ~0 (what is seen sits where the memory has it), a body that moved
+    by less than its Gaussians' spacing gives the motion (one nearest-neighbour step of ICP, Besl &
+    McKay 1992, translation only). d_k = sum_j A_jk delta_{j,o(k)} / (w_k + eps), as in the centroid form.
+
+    Args:
+        a_match: [B, N_o, N]; live_mean: [B, M, 3] metres world; live_token: [B, M] int64 token of
+        each live Gaussian (-1: none); memory_mean: [B, N, 3] metres; memory_group: [B, N] dense
+        object index of each slot (:func:`object_groups`, -1 free).
+    Returns:
+        [B, N, 3] metres (0 on free slots and where no token matches).
+    """
+    b, n_o, n = a_match.shape
+    n_obj = int(memory_group.max().clamp(min=0)) + 1
+    used = memory_group >= 0
+    dist = torch.cdist(live_mean.to(memory_mean.dtype), memory_mean.detach())  # [B,M,N]
+    dist = dist.masked_fill(~used.unsqueeze(1), float("inf"))
+    obj = memory_group.clamp(min=0).unsqueeze(1).expand_as(dist)
+    nearest = torch.full(dist.shape[:2] + (n_obj,), float("inf"), dtype=dist.dtype, device=dist.device)
+    nearest = nearest.scatter_reduce(2, obj, dist, reduce="amin")  # [B,M,O] distance to each object
+    # [B,M,N]: g's nearest slot in that object (an exact tie of two slots, which two distinct
+    # Gaussians of one object practically never give, would count both)
+    hit = ((dist == nearest.gather(2, obj)) & used.unsqueeze(1)).to(dist.dtype)
+    # mean over token j of (g - mu_nn): the memory means carry the gradient, the live ones are data
+    token = torch.nn.functional.one_hot(live_token.clamp(min=0), n_o).to(dist.dtype) * (live_token >= 0).unsqueeze(-1)
+    count = token.sum(1).clamp(min=1)  # [B,N_o]
+    weighted = torch.cat([token, token.unsqueeze(-1).mul(live_mean.to(dist.dtype).unsqueeze(-2)).flatten(-2)], -1)
+    pairs = weighted.transpose(1, 2) @ hit  # [B, N_o + 3 N_o, N]: one bmm, no [B,M,N_o,N] intermediate
+    pull = pairs[:, :n_o]  # [B,N_o,N]: weight of slot k in token j's pairs
+    live_part = pairs[:, n_o:].view(b, n_o, 3, n).transpose(2, 3)  # [B,N_o,N,3]: sum of their g
+    per_slot = live_part - pull.unsqueeze(-1) * memory_mean.unsqueeze(1)  # [B,N_o,N,3]
+    index = memory_group.clamp(min=0)[:, None, :, None].expand(b, n_o, n, 3)
+    sums = torch.zeros(b, n_o, n_obj, 3, dtype=dist.dtype, device=dist.device).scatter_add(2, index, per_slot)
+    per_k = (sums / count[..., None, None]).gather(2, index)  # delta_{j,o(k)}: [B,N_o,N,3]
+    w = match_evidence(a_match)
+    d = (a_match.unsqueeze(-1) * per_k).sum(1) / (w.unsqueeze(-1) + eps)
+    return d * used.unsqueeze(-1)
+
+
 def update_positions(
     memory: TensorDictBase,
     displacement: torch.Tensor,
