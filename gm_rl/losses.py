@@ -56,33 +56,37 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
     return weighted_mean(err, same & static, parts)
 
 
-def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, centroid: torch.Tensor, obs_mask: torch.Tensor,
-                     memory: TensorDictBase, radius: float = 0.05):
-    """Which observation tokens the write should insert: those whose body the memory does not hold
-    near where it is seen now.
+def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torch.Tensor, obs_mask: torch.Tensor,
+                     memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5):
+    """Which observation tokens the write should insert: those whose surface the memory does not hold
+    where it is seen now.
 
     group [B,M] live Gaussians' token (-1: dropped); body_id [B,M] their body (-1 robot, 0 background,
-    k object k); centroid [B,N_o,3] metres world; obs_mask [B,N_o]; memory [B] with labels ->
-    (label [B,N_o] float, weight [B,N_o] bool). A token is new (1) when no valid memory slot of its
-    majority body lies within ``radius`` of its centroid by that body's memory centroid (a moved
-    object is new where it now is; its stale copy is for existence to prune). Robot tokens carry no
-    label (the arm moves every step: its memory copy is always stale).
+    k object k); live_mean [B,M,3] metres world; obs_mask [B,N_o]; memory [B] with labels ->
+    (label [B,N_o] float, weight [B,N_o] bool). A live Gaussian is *covered* when a valid memory
+    Gaussian of its body lies within ``radius``; a token is new (1) when less than ``min_covered`` of
+    its Gaussians are. Per Gaussian rather than per centroid, so that an extended body seen in part
+    (the table under the arm) is not new each step while its memory copy is where it is, and a body
+    that moved away from its copy is new where it now is (the stale copy is for existence to prune).
+    Tokens whose majority is the robot carry no label (the arm moves every step: its memory copy is
+    always stale).
     """
-    n, shifted = centroid.shape[1], body_id + 1  # 0 robot, 1 background, k+1 object k
-    nb = int(max(shifted.max(), memory.get(("label", "body_id")).max() + 1)) + 1
+    n = obs_mask.shape[1]
+    shifted = body_id + 1  # 0 robot, 1 background, k+1 object k
+    nb = int(shifted.max().clamp(min=0)) + 1
     counts = torch.zeros(*group.shape[:1], n, nb, device=group.device)
     index = (group.clamp(min=0) * nb + shifted.clamp(min=0)).to(torch.int64)
     counts.view(group.shape[0], -1).scatter_add_(1, index, (group >= 0).to(counts.dtype))
     token_body = counts.argmax(-1) - 1  # [B,N_o]
     mem_body, valid = memory.get(("label", "body_id")), memory.get("valid")
-    one = torch.nn.functional.one_hot((mem_body + 1).clamp(min=0), nb).to(counts.dtype) * valid.unsqueeze(-1)  # [B,N,nb]
-    size = one.sum(1)  # [B,nb]
-    mem_centroid = (one.transpose(1, 2) @ memory.get("mean").to(counts.dtype)) / size.clamp(min=1).unsqueeze(-1)
-    held = size.gather(1, token_body + 1) > 0  # [B,N_o]
-    where = mem_centroid.gather(1, (token_body + 1).unsqueeze(-1).expand(-1, -1, 3))
-    near = (where - centroid.to(where.dtype)).norm(dim=-1) < radius
-    label = (~(held & near)).to(centroid.dtype)
-    return label, obs_mask.bool() & (token_body >= 0)
+    near = torch.cdist(live_mean.to(memory.get("mean").dtype), memory.get("mean")) < radius  # [B,M,N]
+    same = (body_id.unsqueeze(-1) == mem_body.unsqueeze(1)) & valid.unsqueeze(1)
+    covered = (near & same).any(-1) & (group >= 0)  # [B,M]
+    tokens = group.clamp(min=0)
+    held = torch.zeros(group.shape[0], n, device=group.device).scatter_add_(1, tokens, covered.to(counts.dtype))
+    size = torch.zeros_like(held).scatter_add_(1, tokens, (group >= 0).to(counts.dtype))
+    label = (held < min_covered * size).to(live_mean.dtype)
+    return label, obs_mask.bool() & (token_body >= 0) & (size > 0)
 
 
 def insertion_loss(p_new: torch.Tensor, label: torch.Tensor, weight: torch.Tensor, parts: bool = False):

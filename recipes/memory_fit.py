@@ -48,6 +48,8 @@ def parse_args(argv=None):
     p.add_argument("--demos", type=int, default=48, help="train on seed indices 0..N-1 (collected when missing)")
     p.add_argument("--demo-subtasks", default="2,3,3,4,5", help="num_subtasks cycled when collecting")
     p.add_argument("--demo-workers", type=int, default=2)
+    p.add_argument("--cameras", default="three_view", help="camera rig of collected demonstrations")
+    p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--val-dir", default="", help="a held-out dataset: its L_update (cm) is logged every --ckpt-every")
     p.add_argument("--val-episodes", type=int, default=8)
     p.add_argument("--iterations", type=int, default=300)
@@ -128,7 +130,7 @@ def main(argv=None):
 
     # ---- 1. demonstrations ---------------------------------------------------------------
     collect_demos(args.demo_dir, args.env_id, args.demos, num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
-                  cameras="three_view", image_size=64, workers=args.demo_workers)
+                  cameras=args.cameras, image_size=args.image_size, workers=args.demo_workers)
     dataset = DemoDataset(args.demo_dir)
     print(f"{args.env_id}: {dataset}")
 

@@ -1,5 +1,4 @@
 """Memory state and its tensor operations (gm_rl.memory)."""
-import math
 
 import pytest
 import torch

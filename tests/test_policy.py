@@ -153,15 +153,19 @@ def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     mem["valid"][:] = torch.tensor([[True, True, True, False]])
     mem["label", "body_id"] = torch.tensor([[1, 1, 0, 2]])  # body 1 at x = 0.2, the background; slot 3 free
     mem["mean"] = torch.tensor([[[0.2, 0.0, 0.05], [0.21, 0.0, 0.05], [0.0, 0.0, 0.0], [0.5, 0.0, 0.0]]])
-    # tokens: body 1 where the memory has it, body 1 moved 20 cm, body 2 (only a free slot holds it), robot, padding
-    group = torch.tensor([[0, 0, 1, 2, 2, 3, -1]])
-    body = torch.tensor([[1, 1, 1, 2, 2, -1, 0]])
-    centroid = torch.tensor([[[0.2, 0, 0.05], [0.4, 0, 0.05], [0.5, 0, 0], [0.1, 0.1, 0.3], [0, 0, 0]]])
-    obs_mask = torch.tensor([[True, True, True, True, False]])
-    label, weight = insertion_labels(group, body, centroid, obs_mask, mem)
+    # tokens: body 1 where the memory has it, body 1 moved 20 cm, body 2 (only a free slot holds it), robot,
+    # the background seen far from its one memory Gaussian except in a third of it, padding
+    group = torch.tensor([[0, 0, 1, 2, 2, 3, 4, 4, 4, -1]])
+    body = torch.tensor([[1, 1, 1, 2, 2, -1, 0, 0, 0, 0]])
+    live = torch.tensor([[[0.2, 0, 0.05], [0.22, 0, 0.05], [0.4, 0, 0.05], [0.5, 0, 0], [0.5, 0.01, 0], [0.1, 0.1, 0.3],
+                          [0.01, 0, 0], [0.3, 0.3, 0], [-0.3, 0.3, 0], [0, 0, 0]]])
+    obs_mask = torch.tensor([[True, True, True, True, True, False]])
+    label, weight = insertion_labels(group, body, live, obs_mask, mem)
     assert label[0, :3].tolist() == [0.0, 1.0, 1.0]
-    assert weight[0].tolist() == [True, True, True, False, False]  # the robot and padding carry no label
-    right = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.5]])
+    assert label[0, 4] == 1.0  # a third covered: new
+    assert insertion_labels(group, body, live, obs_mask, mem, min_covered=0.3)[0][0, 4] == 0.0
+    assert weight[0].tolist() == [True, True, True, False, True, False]  # the robot and padding carry no label
+    right = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.99, 0.5]])
     assert insertion_loss(right, label, weight) < insertion_loss(1 - right, label, weight)
 
 
