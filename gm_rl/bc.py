@@ -30,7 +30,8 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from gm_rl.losses import insertion_labels, insertion_loss, moved_bodies, static_bodies, temporal_loss, update_loss
+from gm_rl.losses import (existence_loss, insertion_labels, insertion_loss, moved_bodies, static_bodies, temporal_loss,
+                          update_loss)
 from gm_rl.memory.ops import where_batch
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
@@ -127,8 +128,8 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
-LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior", "insert")
-MEMORY_TERMS = ("update", "temporal", "insert")  # terms that need a written memory (zero in single steps)
+LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior", "insert", "exist")
+MEMORY_TERMS = ("update", "temporal", "insert", "exist")  # terms that need a written memory (zero in single steps)
 
 
 def _distributed() -> bool:
@@ -205,6 +206,7 @@ class SequenceBC:
         labels = insertion_labels(td.get(("live", "group")), td.get(("live", "label", "body_id")),
                                   td.get(("live", "mean")), td.get(("objects", "mask")), old_memory)
         parts["insert"] = insertion_loss(td.get(("uma", "p_new")), *labels, parts=True)
+        parts["exist"] = existence_loss(written, pose, td.get("step_count"), parts=True)
         return self._reduce(parts), new_memory
 
     def _head_parts(self, td: TensorDictBase) -> dict:
@@ -247,13 +249,13 @@ class SequenceBC:
         return {k: parts[k][0] / den[i].clamp(min=1.0).to(parts[k][0].dtype) for i, k in enumerate(LOSS_TERMS)}
 
     def weighted(self, losses: dict):
-        """The paper's total L from its four terms, plus lambda_target L_target, lambda_prior L_prior
-        and lambda_insert L_insert (tensors or floats)."""
+        """The paper's total L from its four terms, plus lambda_target L_target, lambda_prior L_prior,
+        lambda_insert L_insert and lambda_exist L_exist (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"]
                 + p.lambda_target * losses["target"] + p.lambda_prior * losses["prior"]
-                + p.lambda_insert * losses["insert"])
+                + p.lambda_insert * losses["insert"] + p.lambda_exist * losses["exist"])
 
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank

@@ -8,6 +8,8 @@ memory Gaussian (``("memory","label", ...)``, DESIGN section 4), so only trainin
   weighting": the distance between each labelled Gaussian and where its body's current pose puts
   it, weighted ``relevance`` for bodies that move in the episode (the task-relevant ones), 1 for
   static bodies and the background; robot Gaussians (body -1) carry no target.
+- ``existence_loss`` (beyond the paper, ``lambda_exist``): a memory Gaussian should exist when it
+  is still where its body is (keep what is right, prune what is stale).
 - ``temporal_loss``: "coherent memory for static objects via stop-gradient consistency": a
   static body's Gaussians should stay where the previous memory had them, ||mu_t - sg(mu_{t-1})||^2.
 """
@@ -41,6 +43,29 @@ def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.
     weight = torch.where(is_moved, torch.full_like(dist, relevance), torch.ones_like(dist))
     weight = weight * (memory.get("valid") & (body >= 0)).to(dist.dtype)
     return weighted_mean(dist, weight, parts)
+
+
+def existence_loss(memory: TensorDictBase, object_pose: torch.Tensor, step: torch.Tensor | None = None,
+                   radius: float = 0.05, parts: bool = False):
+    """BCE of each labelled memory Gaussian's existence e_k against whether it is still where its body
+    is: 1 when its body's current pose puts it within ``radius`` of its mean, else 0 (a stale copy of
+    a body that moved). Beyond the paper: L_update only scores the Gaussians the memory holds, so
+    losing a body (pruned, or overwritten at the cap) costs it nothing; this term also rewards
+    keeping what is right, e.g. a cube hidden under a lid. Robot Gaussians (body -1) carry no label.
+
+    memory [B] of [B,N,...] with labels; object_pose [B,K,7]; step: optional int64 [B] (or [B,1]), the
+    current step: Gaussians inserted at it are left out (they sit on their body by construction, and
+    their existence is the insertion decision, which ``insertion_loss`` supervises) -> scalar (or
+    (numerator, denominator)).
+    """
+    body = memory.get(("label", "body_id"))
+    target = body_frame(memory.get(("label", "body_coords")), body, object_pose, inverse=False)
+    right = ((memory.get("mean") - target).norm(dim=-1) < radius).to(memory.get("existence").dtype)
+    err = torch.nn.functional.binary_cross_entropy(memory.get("existence").clamp(1e-5, 1 - 1e-5), right, reduction="none")
+    weight = memory.get("valid") & (body >= 0)
+    if step is not None:
+        weight = weight & (memory.get("t_created") != step.reshape(-1, 1))
+    return weighted_mean(err, weight, parts)
 
 
 def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.Tensor, parts: bool = False):

@@ -172,7 +172,7 @@ def main(argv=None):
         batch = collate(random.Random(iter_seed).choices(train, k=args.batch_episodes))
         losses = trainer.step(batch)
         row = dict(iteration=it + 1, lr=lr, update_cm=100 * losses["update"], temporal=losses["temporal"],
-                   insert=losses["insert"], loss=losses["loss"])
+                   insert=losses["insert"], exist=losses["exist"], loss=losses["loss"])
         if val_cm is not None:
             row["val_update_cm"], val_cm = val_cm, None
         if (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations:
@@ -198,11 +198,11 @@ def plot_losses(history: list, path: Path) -> Path:
     from gm_rl.report import _figure
 
     plt = _figure()
-    keys = ("update_cm", "temporal", "insert")
+    keys = ("update_cm", "temporal", "insert", "exist")
     fig, axes = plt.subplots(1, len(keys), figsize=(3.4 * len(keys), 2.8))
     its = [r["iteration"] for r in history]
     for ax, key in zip(axes, keys):
-        ax.plot(its, [r[key] for r in history], lw=0.8, label="train")
+        ax.plot(its, [r.get(key, float("nan")) for r in history], lw=0.8, label="train")
         ax.set_title(key)
         ax.set_xlabel("iteration")
     val = [(r["iteration"], r["val_update_cm"]) for r in history if r.get("val_update_cm") is not None]

@@ -145,6 +145,27 @@ def test_update_and_temporal_losses():
     assert moved_bodies(torch.cat([pose, pose + 0.1])).tolist() == [True]
 
 
+def test_existence_loss_keeps_what_is_on_its_body_and_prunes_stale_copies():
+    from gm_rl.losses import existence_loss
+
+    spec = get_config("tiny").memory.spec()
+    mem = empty_memory(spec.__class__(capacity=4, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = True
+    mem["label", "body_id"] = torch.tensor([[1, 1, 0, -1]])  # body 1 twice (one stale copy), background, robot
+    mem["label", "body_coords"] = torch.zeros(1, 4, 3)
+    pose = torch.tensor([[[0.2, 0.0, 0.05, 1.0, 0, 0, 0]]])
+    mem["mean"] = torch.tensor([[[0.2, 0.0, 0.05], [0.5, 0.0, 0.05], [0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]])
+    mem["t_created"] = torch.tensor([[0, 0, 0, 3]])
+    good, bad = mem.clone(), mem.clone()
+    good["existence"] = torch.tensor([[0.95, 0.05, 0.95, 0.5]])
+    bad["existence"] = torch.tensor([[0.05, 0.95, 0.05, 0.5]])
+    assert existence_loss(good, pose) < 0.1 < existence_loss(bad, pose)
+    num, den = existence_loss(good, pose, parts=True)
+    assert den == 3  # the robot slot carries no label
+    mem["t_created"] = torch.tensor([[3, 0, 0, 3]])  # slot 0 inserted at this step: left out
+    assert existence_loss(mem, pose, torch.tensor([3]), parts=True)[1] == 2
+
+
 def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     from gm_rl.losses import insertion_labels, insertion_loss
 
