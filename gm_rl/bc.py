@@ -144,7 +144,7 @@ class SequenceBC:
     (the same on every rank) and trains on this rank's shard (module docstring).
 
     ``memory_only``: run only the read queries and the memory (UMA + writer) and train on the
-    memory terms alone (L_update, L_temporal, L_insert; ``recipes/memory_fit.py``): the write stream
+    memory terms alone (L_update, L_temporal, L_insert, L_exist; ``recipes/memory_fit.py``): the write stream
     learns to track the scene before, and without, any action loss."""
 
     def __init__(self, policy, optimizer, tbptt: int = 16, grad_clip: float = 1.0, memory_only: bool = False):

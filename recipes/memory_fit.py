@@ -1,8 +1,8 @@
 """Fit the memory write stream alone on expert demonstrations: no action, only the memory losses.
 
-    bash scripts/gm python recipes/memory_fit.py --run-name hb_write \
+    bash scripts/gm python recipes/memory_fit.py --run-name hb_write_cover \
         --demo-dir data/demos/GM-HiddenBin-v1_three_view_64_k2-3-3-4-5 --demos 48 \
-        --val-dir data/demos/hidden_bin_64_heldout_k3 --iterations 300
+        --val-dir data/demos/hidden_bin_64_heldout_k3 --iterations 150
 
 Why: in behaviour cloning the write stream (UMA's matching, the gate eta, insertion and existence)
 is trained through the action loss and the two memory terms together, from a memory that the
@@ -10,8 +10,9 @@ single-step phase never wrote. ``docs/MEMORY_BEHAVIOUR.md`` shows what that gave
 stopped inserting and eta collapsed to 1e-6. This recipe trains the same modules (``ReadQueries`` and
 ``GaussianMemory``) with nothing but the paper's memory terms, lambda_u L_update + lambda_t
 L_temporal, plus the insertion BCE lambda_insert L_insert (``gm_rl.losses``; beyond the paper, on by
-default here), over whole episodes with the memory threaded through time (``SequenceBC`` with
-``memory_only=True``, truncated BPTT). The expert's recorded episode drives the scene, as in
+default here; ``--set policy.lambda_exist=1.0`` adds the existence BCE L_exist). Training runs over
+whole episodes with the memory threaded through time (``SequenceBC`` with ``memory_only=True``,
+truncated BPTT). The expert's recorded episode drives the scene, as in
 ``recipes/memory_quality.py``. The checkpoint holds a whole policy (its other modules at their
 initialisation), so it is what ``recipes/memory_quality.py --checkpoint`` measures and what
 ``recipes/bc_curriculum.py --init-from`` starts from.
