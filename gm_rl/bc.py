@@ -318,6 +318,27 @@ class SequenceBC:
         out["loss"] = float(self.weighted(out))
         return out
 
+    def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int):
+        """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory)."""
+        td = batch[:, t].clone(False)
+        td.set("memory", memory)
+        td.set("step_count", torch.full((batch.shape[0], 1), t, dtype=torch.int64, device=self.device))
+        td = self.forward_step(td)
+        before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
+        return self.step_losses(td, memory, before)
+
+    @torch.no_grad()
+    def evaluate(self, batch: TensorDictBase) -> dict:
+        """Mean losses per step of a [B, T] batch from each episode's start, with no gradient and no
+        optimiser step (e.g. a held-out set): {term: float}."""
+        batch = self._prepare(batch)
+        memory = self.memory.initial_state(batch.shape[0], device=self.device)
+        steps = []
+        for t in range(batch.shape[1]):
+            losses, memory = self._advance(batch, memory, t)
+            steps.append(losses)
+        return {k: float(torch.stack([s[k] for s in steps]).mean()) for k in LOSS_TERMS}
+
     def step(self, batch: TensorDictBase) -> dict:
         """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
         batch = self._prepare(batch)
@@ -328,12 +349,7 @@ class SequenceBC:
             memory = memory.detach()
             window = []
             for t in range(start, min(start + self.tbptt, horizon)):
-                td = batch[:, t].clone(False)
-                td.set("memory", memory)
-                td.set("step_count", torch.full((b, 1), t, dtype=torch.int64, device=self.device))
-                td = self.forward_step(td)
-                before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
-                losses, memory = self.step_losses(td, memory, before)
+                losses, memory = self._advance(batch, memory, t)
                 window.append(losses)
             mean = {k: torch.stack([w[k] for w in window]).mean() for k in LOSS_TERMS}
             self._optimize(self.weighted(mean))

@@ -122,16 +122,6 @@ def dataset_root(args: Args, env_id: str) -> Path:
     return Path(args.demo_dir) / f"{env_id}_{args.cameras}_{args.image_size}_k{args.demo_subtasks.replace(',', '-')}"
 
 
-def config_changes(stored: dict, current: dict) -> dict:
-    """{"section.field": (stored, current)} where a checkpoint's config differs from this run's;
-    fields the stored config predates count only if they change the model (``config.LEGACY``)."""
-    from gm_rl.config import as_dict, config_from_dict
-
-    stored = as_dict(config_from_dict(stored))  # fills the fields it predates with their legacy values
-    return {f"{section}.{k}": (v, current[section].get(k)) for section, fields in stored.items()
-            if isinstance(fields, dict) for k, v in fields.items() if current[section].get(k) != v}
-
-
 def init_distributed(device: str):
     """(rank, world size, device) under torchrun (creates the process group: NCCL for CUDA training,
     gloo on the CPU), else (0, 1, device)."""
@@ -156,7 +146,7 @@ def main(argv=None):
 
     from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers, learning_rate, sample_steps
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
-    from gm_rl.config import as_dict
+    from gm_rl.config import as_dict, config_changes
     from gm_rl.data import DemoDataset, collect_demos
     from gm_rl.policy import init_from_checkpoint, make_policy
     from gm_rl import report as reporting

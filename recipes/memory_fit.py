@@ -84,28 +84,6 @@ def memory_parameters(policy):
     return [p for cls in (ReadQueries, GaussianMemory) for p in find_module(policy, cls).parameters() if p.requires_grad]
 
 
-def held_out_update_cm(trainer, episodes: list) -> float:
-    """Mean L_update (cm, relevance-weighted) over the held-out episodes, without a gradient."""
-    import torch
-
-    from gm_rl.bc import collate
-
-    batch = trainer._prepare(collate(episodes))
-    b, horizon = batch.shape
-    memory = trainer.memory.initial_state(b)
-    values = []
-    with torch.no_grad():
-        for t in range(horizon):
-            td = batch[:, t].clone(False)
-            td.set("memory", memory)
-            td.set("step_count", torch.full((b, 1), t, dtype=torch.int64))
-            td = trainer.forward_step(td)
-            before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
-            losses, memory = trainer.step_losses(td, memory, before)
-            values.append(float(losses["update"]))
-    return 100 * sum(values) / len(values)
-
-
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -114,7 +92,7 @@ def main(argv=None):
     from gm_rl import report as reporting
     from gm_rl.bc import SequenceBC, cache_dataset, collate, learning_rate
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
-    from gm_rl.config import as_dict
+    from gm_rl.config import as_dict, config_changes
     from gm_rl.data import DemoDataset, collect_demos
     from gm_rl.modules.gaussian_encoder import GaussianEncoder
     from gm_rl.policy import find_module, make_policy
@@ -142,8 +120,8 @@ def main(argv=None):
     train = cache_dataset(dataset, policy, [i for i in range(len(dataset)) if dataset.metas[i]["seed"] < args.demos])
     val = []
     if args.val_dir:
-        held_out = DemoDataset(args.val_dir)
-        val = cache_dataset(held_out, policy, range(min(args.val_episodes, len(held_out))))
+        val_set = DemoDataset(args.val_dir)
+        val = cache_dataset(val_set, policy, range(min(args.val_episodes, len(val_set))))
     params = memory_parameters(policy)
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt, memory_only=True)
@@ -155,14 +133,19 @@ def main(argv=None):
     history, start = [], 0
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path)
-        if state["config"] != as_dict(cfg):
-            raise ValueError(f"{ckpt_path} was trained with another config; resume with the same --set overrides "
-                             f"or use another --run-name")
+        changed = config_changes(state["config"], as_dict(cfg))
+        if changed:
+            raise ValueError(f"{ckpt_path} was trained with another config ({changed}: checkpoint, now); resume "
+                             f"with the same --set overrides or use another --run-name")
         policy.load_state_dict(state["policy"])
         optimizer.load_state_dict(state["optimizer"])
         history, start = state["history"], state["iteration"]
         print(f"resumed from {ckpt_path} at iteration {start}")
-    val_cm = held_out_update_cm(trainer, val) if val and start == 0 else None
+
+    def held_out_update_cm() -> float:
+        return 100 * trainer.evaluate(collate(val))["update"]
+
+    val_cm = held_out_update_cm() if val and start == 0 else None
     bar = tqdm(range(start, args.iterations), desc="memory fit", initial=start, total=args.iterations)
     for it in bar:
         iter_seed = args.seed * 1_000_003 + it  # the batch depends only on (seed, iteration): resumable
@@ -176,15 +159,15 @@ def main(argv=None):
                    insert=losses["insert"], exist=losses["exist"], loss=losses["loss"])
         if val_cm is not None:
             row["val_update_cm"], val_cm = val_cm, None
-        if (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations:
-            if val:
-                row["val_update_cm"] = held_out_update_cm(trainer, val)
-            save_checkpoint(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), iteration=it + 1,
-                                 history=history + [row], config=as_dict(cfg), args=vars(args)), ckpt_path)
+        due = (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations
+        if due and val:
+            row["val_update_cm"] = held_out_update_cm()
         history.append(row)
         bar.set_postfix(update_cm=f"{row['update_cm']:.2f}", insert=f"{row['insert']:.3f}",
                         val=f"{row.get('val_update_cm', float('nan')):.2f}")
-        if (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations:
+        if due:
+            save_checkpoint(dict(policy=policy.state_dict(), optimizer=optimizer.state_dict(), iteration=it + 1,
+                                 history=history, config=as_dict(cfg), args=vars(args)), ckpt_path)
             reporting.write_csv(run / "metrics.csv", history)
 
     # ---- 4. curves -------------------------------------------------------------------------
