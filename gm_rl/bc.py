@@ -30,8 +30,8 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from gm_rl.losses import (existence_loss, insertion_labels, insertion_loss, moved_bodies, static_bodies, temporal_loss,
-                          update_loss)
+from gm_rl.losses import (existence_loss, insertion_labels, insertion_loss, moved_bodies, proposal_loss, seen_bodies,
+                          static_bodies, temporal_loss, update_loss)
 from gm_rl.memory.ops import where_batch
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
 from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
@@ -128,8 +128,8 @@ def collate(episodes: list) -> TensorDictBase:
     return torch.stack(padded)
 
 
-LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior", "insert", "exist")
-MEMORY_TERMS = ("update", "temporal", "insert", "exist")  # terms that need a written memory (zero in single steps)
+LOSS_TERMS = ("action", "complete", "update", "temporal", "target", "prior", "insert", "exist", "propose")
+MEMORY_TERMS = ("update", "temporal", "insert", "exist", "propose")  # terms that need a written memory (zero in single steps)
 
 
 def _distributed() -> bool:
@@ -193,7 +193,7 @@ class SequenceBC:
             write = write_due(td.get("step_count").reshape(-1), td.get(("task", "subtask_done")).reshape(-1).bool(), p.write_every)
             new_memory = where_batch(write & mask, written, old_memory)
         else:
-            new_memory = old_memory
+            write, new_memory = torch.zeros_like(mask), old_memory
         if p.memory_type == "token2d":
             # L_update and L_temporal supervise Gaussian positions against the labels that follow each
             # Gaussian (("memory","label", ...)); a 2D token bank has neither positions nor labels
@@ -207,6 +207,10 @@ class SequenceBC:
                                   td.get(("live", "mean")), td.get(("objects", "mask")), old_memory)
         parts["insert"] = insertion_loss(td.get(("uma", "p_new")), *labels, parts=True)
         parts["exist"] = existence_loss(written, pose, td.get("step_count"), parts=True)
+        seen = seen_bodies(td.get(("live", "label", "body_id")), td.get(("live", "group")), pose.shape[1])
+        seen = seen & (write & mask).unsqueeze(-1)  # a step that does not write proposes nothing
+        parts["propose"] = proposal_loss(old_memory, td.get(("uma", "displacement")), pose, td.get("moved"), seen,
+                                         p.relevance_weight, parts=True)
         return self._reduce(parts), new_memory
 
     def _head_parts(self, td: TensorDictBase) -> dict:
@@ -250,12 +254,13 @@ class SequenceBC:
 
     def weighted(self, losses: dict):
         """The paper's total L from its four terms, plus lambda_target L_target, lambda_prior L_prior,
-        lambda_insert L_insert and lambda_exist L_exist (tensors or floats)."""
+        lambda_insert L_insert, lambda_exist L_exist and lambda_propose L_propose (tensors or floats)."""
         p = self.cfg.policy
         return (losses["action"] + p.lambda_complete * losses["complete"]
                 + p.lambda_temporal * losses["temporal"] + p.lambda_update * losses["update"]
                 + p.lambda_target * losses["target"] + p.lambda_prior * losses["prior"]
-                + p.lambda_insert * losses["insert"] + p.lambda_exist * losses["exist"])
+                + p.lambda_insert * losses["insert"] + p.lambda_exist * losses["exist"]
+                + p.lambda_propose * losses["propose"])
 
     def _sum_gradients(self) -> None:
         """Sum gradients over ranks in one flat all_reduce. A parameter with a gradient on any rank

@@ -8,6 +8,9 @@ memory Gaussian (``("memory","label", ...)``, DESIGN section 4), so only trainin
   weighting": the distance between each labelled Gaussian and where its body's current pose puts
   it, weighted ``relevance`` for bodies that move in the episode (the task-relevant ones), 1 for
   static bodies and the background; robot Gaussians (body -1) carry no target.
+- ``proposal_loss`` (beyond the paper, ``lambda_propose``): L_update on the write's proposal, where
+  each memory Gaussian would be at eta = 1, for the bodies the observation sees. It trains the
+  matching whatever eta is (see its docstring).
 - ``existence_loss`` (beyond the paper, ``lambda_exist``): a memory Gaussian should exist when it
   is still where its body is (keep what is right, prune what is stale).
 - ``temporal_loss``: "coherent memory for static objects via stop-gradient consistency": a
@@ -31,9 +34,9 @@ def weighted_mean(err: torch.Tensor, weight: torch.Tensor, parts: bool = False):
 
 
 def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.Tensor, relevance: float = 5.0,
-                parts: bool = False):
+                parts: bool = False, mask: torch.Tensor | None = None):
     """memory [B] of [B,N,...] with labels; object_pose [B,K,7]; moved bool [B,K] (body k+1 moves in
-    the episode). Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot),
+    the episode); mask: optional bool [B,N], the slots that count (default: every labelled one). Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot),
     or its (numerator, denominator) with ``parts``."""
     body = memory.get(("label", "body_id"))
     target = body_frame(memory.get(("label", "body_coords")), body, object_pose, inverse=False)
@@ -41,8 +44,41 @@ def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.
     k = object_pose.shape[1]
     is_moved = moved.gather(1, (body - 1).clamp(0, max(k - 1, 0))) & (body >= 1) if k else torch.zeros_like(body, dtype=torch.bool)
     weight = torch.where(is_moved, torch.full_like(dist, relevance), torch.ones_like(dist))
-    weight = weight * (memory.get("valid") & (body >= 0)).to(dist.dtype)
+    keep = memory.get("valid") & (body >= 0)
+    weight = weight * (keep if mask is None else keep & mask).to(dist.dtype)
     return weighted_mean(dist, weight, parts)
+
+
+def seen_bodies(body_id: torch.Tensor, group: torch.Tensor, num_bodies: int) -> torch.Tensor:
+    """Which bodies the observation sees: live labels body_id [B,M] (-1 robot, 0 background, k object k)
+    and tokens group [B,M] (-1: dropped) -> bool [B, num_bodies + 1], index 0 the background."""
+    seen = torch.zeros(body_id.shape[0], num_bodies + 2, dtype=torch.bool, device=body_id.device)
+    index = torch.where(group >= 0, body_id + 1, torch.zeros_like(body_id)).clamp(0, num_bodies + 1)
+    seen.scatter_(1, index, torch.ones_like(index, dtype=torch.bool))
+    return seen[:, 1:]  # column 0 collected the robot and the dropped Gaussians
+
+
+def proposal_loss(memory: TensorDictBase, displacement: torch.Tensor, object_pose: torch.Tensor, moved: torch.Tensor,
+                  seen: torch.Tensor, relevance: float = 5.0, parts: bool = False):
+    """L_update on the write's proposal (beyond the paper): each memory Gaussian moved by its full step,
+    mean + d (eta = 1), against where its body is now, for the bodies the observation sees.
+
+    Why: eta multiplies the step, so L_update's gradient reaches the matching (A_match, through d)
+    only as much as eta is open, and in every fitted run eta closed within a few iterations, before
+    the matching had learnt which token is which body (``docs/MEMORY_BEHAVIOUR.md`` section 3).
+    With the proposal trained on its own, the gate is left the choice the paper describes: trust the
+    observation where it is right and differs from the memory (a moved body), preserve elsewhere.
+    Bodies out of sight have no right proposal (nothing observed to move them to) and carry no weight.
+
+    memory [B] of [B,N,...] with labels (the memory *before* the write); displacement [B,N,3] metres;
+    object_pose [B,K,7]; moved bool [B,K]; seen bool [B,K+1] (``seen_bodies``) -> scalar (or parts).
+    """
+    body = memory.get(("label", "body_id"))
+    proposal = memory.clone(False)
+    proposal.set("mean", memory.get("mean") + displacement)
+    k = object_pose.shape[1]
+    in_view = seen.gather(1, body.clamp(0, k)) & (body >= 0)
+    return update_loss(proposal, object_pose, moved, relevance, parts=parts, mask=in_view)
 
 
 def existence_loss(memory: TensorDictBase, object_pose: torch.Tensor, step: torch.Tensor | None = None,

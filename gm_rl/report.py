@@ -10,7 +10,7 @@ import csv
 import os
 from pathlib import Path
 
-LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target", "prior", "insert", "exist")
+LOSS_KEYS = ("loss", "action", "complete", "temporal", "update", "target", "prior", "insert", "exist", "propose")
 # (histories from before a term existed lack it: it plots and prints as nan)
 
 

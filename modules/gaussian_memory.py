@@ -12,7 +12,7 @@ Keys (batch dims [B]; one batch dim, as in a rollout step):
   optionally ``"write_memory"`` [B,1] bool (default: write every step) and, for the
   visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
 - writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "q_obs")`` [B,N_o,d], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
-  ``("uma", "p_new")`` [B,N_o], ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
+  ``("uma", "p_new")`` [B,N_o], ``("uma", "displacement")`` [B,N,3] (each slot's step at eta = 1), ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
   ``("next", "memory", ...)``.
 
 Ablation switches (``gm_rl.config`` lists the rows): ``UMAConfig.readout="decoupled"`` swaps UMA for
@@ -146,7 +146,7 @@ class GaussianMemory(TensorDictModuleBase):
         self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
         if mem.tcp_relative:
             self.in_keys.append(("obs", "proprio"))
-        self.out_keys = [("uma", k) for k in ("z_mem", "q_obs", "match", "eta", "p_new", "inserted", "pruned")] + [
+        self.out_keys = [("uma", k) for k in ("z_mem", "q_obs", "match", "eta", "p_new", "displacement", "inserted", "pruned")] + [
             ("next", *k) for k in self.mem_keys
         ]
 
@@ -227,7 +227,7 @@ class GaussianMemory(TensorDictModuleBase):
             zero = torch.zeros_like(t)
             new_memory = memory.clone(False)
             stats = dict(eta=torch.zeros_like(memory.get("existence")), p_new=torch.zeros_like(obs_mask, dtype=centroid.dtype),
-                         inserted=zero, pruned=zero)
+                         displacement=torch.zeros_like(memory.get("mean")), inserted=zero, pruned=zero)
         else:
             time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
             visible = None

@@ -129,7 +129,9 @@ class MemoryWriter(nn.Module):
         time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged;
         also forced False where obs_mask holds no token);
         visible: optional [B,N] (visibility-aware existence).
-        Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B]).
+        Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B] and
+        displacement [B,N,3] metres: the step d_k each slot would take at eta = 1, the proposal that
+        ``losses.proposal_loss`` scores).
         """
         valid = memory.get("valid")
         n_live = valid.sum(-1, keepdim=True).clamp(min=1).float()
@@ -167,6 +169,7 @@ class MemoryWriter(nn.Module):
         stats = dict(
             eta=eta,
             p_new=p_new,
+            displacement=disp,
             inserted=torch.where(write, inserted, zero),
             pruned=torch.where(write, pruned, zero),
         )

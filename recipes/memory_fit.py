@@ -23,6 +23,10 @@ the frozen encoder's outputs cached per step; (3) ``--iterations`` optimiser pas
 ``--batch-episodes`` whole episodes, with the held-out L_update (cm) of ``--val-dir`` every
 ``--ckpt-every`` iterations; atomic ``checkpoint.pt`` (a killed run resumes with the same command);
 (4) ``metrics.csv`` and ``losses.png`` in ``runs/memory_fit/<run-name>/``.
+
+Stages: ``--init-from CKPT`` starts from another fit's weights, ``--keep-init writer.mlp_eta`` leaves
+the named parameters at their fresh initialisation, and ``--train-only writer.mlp_eta`` trains only
+those (e.g. the gate on top of a trained matching).
 """
 from __future__ import annotations
 
@@ -62,6 +66,13 @@ def parse_args(argv=None):
     p.add_argument("--ckpt-every", type=int, default=20)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                    help=f"config override on top of bc_curriculum's config and {DEFAULT_OVERRIDES}")
+    p.add_argument("--init-from", default="", help="start from this checkpoint's weights (a fresh run only)")
+    p.add_argument("--keep-init", default="", metavar="NAMES",
+                   help="comma-separated parameter-name parts (e.g. writer.mlp_eta) that keep their fresh "
+                        "initialisation instead of --init-from's values")
+    p.add_argument("--train-only", default="", metavar="NAMES",
+                   help="comma-separated parameter-name parts: train only the write-stream parameters whose name "
+                        "contains one (default: all of them)")
     p.add_argument("--out", default="runs/memory_fit")
     return p.parse_args(argv)
 
@@ -75,13 +86,39 @@ def model_config(overrides: list):
     return bc.recipe_config(bc.parse_args([a for o in DEFAULT_OVERRIDES + overrides for a in ("--set", o)]))
 
 
-def memory_parameters(policy):
+def name_parts(names: str) -> list:
+    """"a,b" -> ["a", "b"] (empty: [])."""
+    return [n.strip() for n in names.split(",") if n.strip()]
+
+
+def memory_parameters(policy, only: list = ()):
     """The trainable parameters of the write stream: ReadQueries (UMA self-attends [Q_obs; Q_read])
-    and GaussianMemory (tokenizer, UMA, writer)."""
+    and GaussianMemory (tokenizer, UMA, writer); with ``only``, those whose name contains one of its
+    parts (e.g. ``["writer.mlp_eta"]``: the gate alone)."""
     from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
     from gm_rl.policy import find_module
 
-    return [p for cls in (ReadQueries, GaussianMemory) for p in find_module(policy, cls).parameters() if p.requires_grad]
+    named = [(n, p) for cls in (ReadQueries, GaussianMemory) for n, p in find_module(policy, cls).named_parameters()
+             if p.requires_grad]
+    chosen = [p for n, p in named if not only or any(part in n for part in only)]
+    if not chosen:
+        raise ValueError(f"--train-only {only} matches no write-stream parameter; names look like "
+                         f"{[n for n, _ in named[:3]]} ... {[n for n, _ in named[-3:]]}")
+    return chosen
+
+
+def load_initial_weights(policy, path: str, keep: list) -> int:
+    """Copy ``path``'s policy weights into ``policy``, except the entries whose name contains a part of
+    ``keep`` (they keep their fresh initialisation); returns how many entries kept theirs."""
+    from gm_rl.checkpoint import load_checkpoint
+
+    state = load_checkpoint(path)["policy"]
+    kept = [k for k in state if any(part in k for part in keep)]
+    if keep and not kept:
+        raise ValueError(f"--keep-init {keep} matches no entry of {path}")
+    own = policy.state_dict()
+    policy.load_state_dict({k: (own[k] if k in kept else v) for k, v in state.items()})
+    return len(kept)
 
 
 def main(argv=None):
@@ -117,12 +154,15 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     policy = make_policy(cfg)
     find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
+    if args.init_from and not os.path.exists(run / "checkpoint.pt"):
+        kept = load_initial_weights(policy, args.init_from, name_parts(args.keep_init))
+        print(f"weights from {args.init_from} ({kept} entries kept their initialisation)")
     train = cache_dataset(dataset, policy, [i for i in range(len(dataset)) if dataset.metas[i]["seed"] < args.demos])
     val = []
     if args.val_dir:
         val_set = DemoDataset(args.val_dir)
         val = cache_dataset(val_set, policy, range(min(args.val_episodes, len(val_set))))
-    params = memory_parameters(policy)
+    params = memory_parameters(policy, name_parts(args.train_only))
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt, memory_only=True)
     print(f"write stream: {sum(p.numel() for p in params):,} trainable parameters; {len(train)} episodes, "
@@ -156,7 +196,8 @@ def main(argv=None):
         batch = collate(random.Random(iter_seed).choices(train, k=args.batch_episodes))
         losses = trainer.step(batch)
         row = dict(iteration=it + 1, lr=lr, update_cm=100 * losses["update"], temporal=losses["temporal"],
-                   insert=losses["insert"], exist=losses["exist"], loss=losses["loss"])
+                   insert=losses["insert"], exist=losses["exist"], propose_cm=100 * losses["propose"],
+                   loss=losses["loss"])
         if val_cm is not None:
             row["val_update_cm"], val_cm = val_cm, None
         due = (it + 1) % args.ckpt_every == 0 or it + 1 == args.iterations
@@ -182,7 +223,7 @@ def plot_losses(history: list, path: Path) -> Path:
     from gm_rl.report import _figure
 
     plt = _figure()
-    keys = ("update_cm", "temporal", "insert", "exist")
+    keys = ("update_cm", "temporal", "insert", "exist", "propose_cm")
     fig, axes = plt.subplots(1, len(keys), figsize=(3.4 * len(keys), 2.8))
     its = [r["iteration"] for r in history]
     for ax, key in zip(axes, keys):

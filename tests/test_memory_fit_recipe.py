@@ -1,5 +1,6 @@
 """recipes/memory_fit.py end to end on the real simulator: collect one demonstration, fit the write
-stream for two iterations with a held-out L_update, resume for a third, refuse another config."""
+stream for two iterations with a held-out L_update, resume for a third, refuse another config; then a
+second stage that trains the gate alone from the first's weights."""
 import importlib.util
 import sys
 from pathlib import Path
@@ -40,3 +41,16 @@ def test_memory_fit_trains_resumes_and_refuses_another_config(tmp_path):
     assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
     with pytest.raises(ValueError, match="another config"):
         recipe.main(common + ["--iterations", "4", "--set", "memory.fixed_eta=0.3"])
+
+    # stage 2: the first fit's weights, the gate re-initialised and trained alone
+    stage = [a if a != "t" else "gate" for a in common] + ["--iterations", "1", "--set", "policy.lambda_propose=1.0"]
+    with pytest.raises(ValueError, match="matches no write-stream parameter"):
+        recipe.main(stage + ["--init-from", str(run / "checkpoint.pt"), "--train-only", "no_such_part"])
+    recipe.main(stage + ["--init-from", str(run / "checkpoint.pt"), "--keep-init", "writer.mlp_eta",
+                         "--train-only", "writer.mlp_eta"])
+    first = torch.load(run / "checkpoint.pt", weights_only=False)["policy"]
+    second = torch.load(tmp_path / "runs" / "gate" / "checkpoint.pt", weights_only=False)
+    gate = [k for k in first if "writer.mlp_eta" in k]
+    assert gate and all(not torch.equal(first[k], second["policy"][k]) for k in gate)
+    assert all(torch.equal(first[k], v) for k, v in second["policy"].items() if k not in gate)
+    assert "propose_cm" in second["history"][0]

@@ -166,6 +166,29 @@ def test_existence_loss_keeps_what_is_on_its_body_and_prunes_stale_copies():
     assert existence_loss(mem, pose, torch.tensor([3]), parts=True)[1] == 2
 
 
+def test_proposal_loss_scores_the_full_step_of_bodies_in_view():
+    from gm_rl.losses import proposal_loss, seen_bodies
+
+    spec = get_config("tiny").memory.spec()
+    mem = empty_memory(spec.__class__(capacity=4, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = True
+    mem["label", "body_id"] = torch.tensor([[1, 2, 0, -1]])  # body 1 (moved 10 cm), body 2, background, robot
+    mem["label", "body_coords"] = torch.zeros(1, 4, 3)
+    pose = torch.tensor([[[0.3, 0.0, 0.05, 1.0, 0, 0, 0], [0.0, 0.4, 0.05, 1.0, 0, 0, 0]]])
+    mem["mean"] = torch.tensor([[[0.2, 0.0, 0.05], [0.0, 0.4, 0.05], [0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]])
+    moved = torch.tensor([[True, False]])
+    # live Gaussians of the background and body 1 (one dropped Gaussian of body 2, one robot Gaussian)
+    seen = seen_bodies(torch.tensor([[0, 1, 2, -1]]), torch.tensor([[0, 1, -1, 2]]), 2)
+    assert seen.tolist() == [[True, True, False]]
+    right = torch.tensor([[[0.1, 0.0, 0.0], [0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    assert proposal_loss(mem, right, pose, moved, seen) < 1e-6  # body 2 is out of view: its wrong step is not scored
+    wrong = torch.zeros(1, 4, 3, requires_grad=True)  # the memory as it is: body 1 stays 10 cm behind
+    num, den = proposal_loss(mem, wrong, pose, moved, seen, relevance=5.0, parts=True)
+    assert den == 6 and torch.isclose(num / den, torch.tensor(0.5 / 6))  # 5 x 10 cm over weights 5 + 1
+    (num / den).backward()
+    assert wrong.grad[0, 0, 0] < 0 and wrong.grad[0, 1:].abs().sum() == 0  # pushes body 1 forward, nothing else
+
+
 def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     from gm_rl.losses import insertion_labels, insertion_loss
 
