@@ -36,8 +36,9 @@ def weighted_mean(err: torch.Tensor, weight: torch.Tensor, parts: bool = False):
 def update_loss(memory: TensorDictBase, object_pose: torch.Tensor, moved: torch.Tensor, relevance: float = 5.0,
                 parts: bool = False, mask: torch.Tensor | None = None):
     """memory [B] of [B,N,...] with labels; object_pose [B,K,7]; moved bool [B,K] (body k+1 moves in
-    the episode); mask: optional bool [B,N], the slots that count (default: every labelled one). Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot),
-    or its (numerator, denominator) with ``parts``."""
+    the episode); mask: optional bool [B,N], the slots that count (default: every labelled one).
+    Returns the weighted mean distance in metres (a scalar; 0 with no labelled slot), or its
+    (numerator, denominator) with ``parts``."""
     body = memory.get(("label", "body_id"))
     target = body_frame(memory.get(("label", "body_coords")), body, object_pose, inverse=False)
     dist = (memory.get("mean") - target).norm(dim=-1)
