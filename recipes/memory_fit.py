@@ -94,7 +94,7 @@ def name_parts(names: str) -> list:
 def memory_parameters(policy, only: list = ()):
     """The trainable parameters of the write stream: ReadQueries (UMA self-attends [Q_obs; Q_read])
     and GaussianMemory (tokenizer, UMA, writer); with ``only``, those whose name contains one of its
-    parts (e.g. ``["writer.mlp_eta"]``: the gate alone)."""
+    parts (e.g. ``["writer.mlp_eta"]``: the gate alone), and the others stop requiring gradients."""
     from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
     from gm_rl.policy import find_module
 
@@ -104,6 +104,8 @@ def memory_parameters(policy, only: list = ()):
     if not chosen:
         raise ValueError(f"--train-only {only} matches no write-stream parameter; names look like "
                          f"{[n for n, _ in named[:3]]} ... {[n for n, _ in named[-3:]]}")
+    for _, p in named:  # the others get no gradient at all: backward then skips their work
+        p.requires_grad_(any(p is c for c in chosen))
     return chosen
 
 
