@@ -234,13 +234,13 @@ def config_from_dict(data: dict) -> Config:
     return cfg
 
 
-
 def config_changes(stored: dict, current: dict) -> dict:
     """{"section.field": (stored, current)} where a checkpoint's config (``as_dict`` form) differs
     from this run's; fields the stored config predates count only if they change the model (``LEGACY``)."""
     stored = as_dict(config_from_dict(stored))  # fills the fields it predates with their legacy values
     return {f"{section}.{k}": (v, current[section].get(k)) for section, fields in stored.items()
             if isinstance(fields, dict) for k, v in fields.items() if current[section].get(k) != v}
+
 
 def parse_value(text: str):
     """A command-line value: int, float, true/false/none, else the string."""

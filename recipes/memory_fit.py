@@ -100,27 +100,26 @@ def memory_parameters(policy, only: list = ()):
 
     named = [(n, p) for cls in (ReadQueries, GaussianMemory) for n, p in find_module(policy, cls).named_parameters()
              if p.requires_grad]
-    chosen = [p for n, p in named if not only or any(part in n for part in only)]
-    if not chosen:
+    train = [not only or any(part in n for part in only) for n, _ in named]
+    if not any(train):
         raise ValueError(f"--train-only {only} matches no write-stream parameter; names look like "
                          f"{[n for n, _ in named[:3]]} ... {[n for n, _ in named[-3:]]}")
-    for _, p in named:  # the others get no gradient at all: backward then skips their work
-        p.requires_grad_(any(p is c for c in chosen))
-    return chosen
+    for (_, p), on in zip(named, train):  # the others get no gradient at all: backward then skips their work
+        p.requires_grad_(on)
+    return [p for (_, p), on in zip(named, train) if on]
 
 
 def load_initial_weights(policy, path: str, keep: list) -> int:
-    """Copy ``path``'s policy weights into ``policy``, except the entries whose name contains a part of
-    ``keep`` (they keep their fresh initialisation); returns how many entries kept theirs."""
-    from gm_rl.checkpoint import load_checkpoint
+    """Load ``path``'s weights into ``policy`` (``gm_rl.policy.init_from_checkpoint``), then put back the
+    fresh initialisation of the entries whose name contains a part of ``keep``; returns how many did."""
+    from gm_rl.policy import init_from_checkpoint
 
-    state = load_checkpoint(path)["policy"]
-    kept = [k for k in state if any(part in k for part in keep)]
-    if keep and not kept:
-        raise ValueError(f"--keep-init {keep} matches no entry of {path}")
-    own = policy.state_dict()
-    policy.load_state_dict({k: (own[k] if k in kept else v) for k, v in state.items()})
-    return len(kept)
+    fresh = {k: v.clone() for k, v in policy.state_dict().items() if any(part in k for part in keep)}
+    if keep and not fresh:
+        raise ValueError(f"--keep-init {keep} matches no entry of this policy's state")
+    init_from_checkpoint(policy, path)
+    policy.load_state_dict(fresh, strict=False)
+    return len(fresh)
 
 
 def main(argv=None):
