@@ -6,9 +6,11 @@ Runs the policy on every step of the dataset as single-step training does (empty
 forced sub-task index), relabelled with the current scripted expert (``--no-relabel``: the stored
 labels), and prints the mean absolute error of the action it would execute (the prior's, or the
 diffusion head's first chunk step when the policy has no prior) against the label's position
-dims, for all steps, the steps with the object grasped, and "carry near the goal, above it"
+dims, for all steps, the steps with the object grasped, "carry near the goal, above it"
 (grasped, first sub-task, the goal 1.5-7 cm away in xy and over 2 cm below the object): the
-states where session 6's policies stalled (docs/RESULTS.md). For a policy with a pointer it also
+states where session 6's policies stalled (docs/RESULTS.md), and "hover near the object, above it"
+(not grasped, first sub-task, the object within 3 cm in xy and 2-7 cm below the TCP): where session
+10's DAgger policies stalled before the grasp. For a policy with a pointer it also
 prints the pointer's TCP-to-object error per sub-task kind (``privileged/subtask_kind``). A
 closed-loop failure in states the policy fits well points at distribution shift; one in states it
 fits badly, at the labels or the model. ``--min-subtasks`` / ``--max-episodes`` pick episodes.
@@ -18,6 +20,9 @@ from __future__ import annotations
 import argparse
 
 import torch
+
+
+CARRY, HOVER = "carry near the goal, above it", "hover near the object, above it"
 
 
 def parse_args(argv=None):
@@ -46,8 +51,7 @@ def main(args):
     indices = indices[:args.max_episodes] if args.max_episodes else indices
     cached = cache_dataset(dataset, policy, indices, relabel=args.relabel)
     trainer = SequenceBC(policy, optimizer=None)
-    rows = {"predicted": [], "label": [], "grasped": [], "carry near the goal, above it": [], "pointer": [], "goal": [],
-            "kind": []}
+    rows = {"predicted": [], "label": [], "grasped": [], CARRY: [], HOVER: [], "pointer": [], "goal": [], "kind": []}
     with torch.no_grad():
         for i, episode in zip(indices, cached):
             td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
@@ -68,14 +72,17 @@ def main(args):
                 rows["goal"].append((pred[:, 3:] - offset[:, 3:]).norm(dim=-1) * 10)
                 rows["kind"].append(raw.get(("privileged", "subtask_kind")).reshape(-1))
             near = rel[:, :2].norm(dim=-1)
-            carry = grasped & (episode.get(("task", "subtask")).reshape(-1) == 0) & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
+            first = episode.get(("task", "subtask")).reshape(-1) == 0
+            carry = grasped & first & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
+            to_obj = offset[:, :3] * 0.1  # object - TCP, metres
+            hover = ~grasped & first & (to_obj[:, :2].norm(dim=-1) < 0.03) & (to_obj[:, 2] < -0.02) & (to_obj[:, 2] > -0.07)
             for key, value in (("predicted", predicted), ("label", episode.get("action_chunk")[:, 0, :3]),
-                               ("grasped", grasped), ("carry near the goal, above it", carry)):
+                               ("grasped", grasped), (CARRY, carry), (HOVER, hover)):
                 rows[key].append(value)
     cat = {k: torch.cat(v) for k, v in rows.items() if v}
     error = (cat["predicted"] - cat["label"]).abs()
     print(f"{args.checkpoint} on {args.dataset} ({'relabelled' if args.relabel else 'stored labels'}), position dims x y z:")
-    for name in ("all", "grasped", "carry near the goal, above it"):
+    for name in ("all", "grasped", CARRY, HOVER):
         m = torch.ones_like(cat["grasped"]) if name == "all" else cat[name]
         if not m.any():
             print(f"  {name:32s} no steps")
