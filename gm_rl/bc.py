@@ -78,10 +78,11 @@ def action_chunks(actions: torch.Tensor, horizon: int):
 
 @torch.no_grad()
 def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text: TextEncoder, horizon: int,
-                  chunk: int = 32):
+                  chunk: int = 32, keep=()):
     """What training reads of one decoded demo episode [T]: frozen-encoder outputs, labels, text
     embeddings, action chunks, and the body-motion masks of the memory losses. ``encoder=None`` (a
-    policy without Gaussians, ``policy.memory_type="token2d"``): observations only, no encoder outputs."""
+    policy without Gaussians, ``policy.memory_type="token2d"``): observations only, no encoder outputs.
+    ``keep``: more keys of the episode copied as they are (e.g. a scripted expert's privileged inputs)."""
     labeler = GaussianLabeler()
     parts = []
     if encoder is None:
@@ -93,7 +94,7 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
         parts.append(td.exclude(("obs", "segmentation"), ("privileged", "segmentation")))
     out = torch.cat(parts)
     out.set(("task", "text_embedding"), text.embed(_strings(episode.get(("task", "instruction")))))
-    for key in TASK_KEEP:
+    for key in [*TASK_KEEP, *keep]:
         out.set(key, episode.get(key))
     if all(k in episode.keys(True, True) for k in TARGET_KEYS):
         tcp = episode.get(("obs", "proprio"))[..., -7:-4].float()
@@ -402,15 +403,18 @@ def fit_normalizers(policy, episodes: list) -> None:
     find_module(policy, ProprioEncoder).set_statistics(torch.cat([e.get(("obs", "proprio")) for e in episodes]))
 
 
-def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False) -> list:
+def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False,
+                  expert_inputs: bool = False) -> list:
     """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i].
 
     ``relabel``: first replace each episode's actions by the current scripted expert's
-    (``gm_rl.data.relabel``), e.g. after an expert changed."""
+    (``gm_rl.data.relabel``), e.g. after an expert changed. ``expert_inputs``: keep the expert's
+    privileged inputs in the cache (``gm_rl.data.tcp_jitter`` relabels moved steps with them)."""
     from gm_rl.data.relabel import expert_for, relabel_actions
 
     encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
+    keep = expert_for(dataset).in_keys if expert_inputs else ()
     expert = expert_for(dataset) if relabel else None
     indices = range(len(dataset)) if indices is None else indices
     out = []
@@ -418,5 +422,5 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
         episode = dataset.episode(i)
         if expert is not None:
             relabel_actions(episode, expert)
-        out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon))
+        out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon, keep=keep))
     return out

@@ -51,6 +51,8 @@ class Args:
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
     extra_data: str = ""  # comma list of more dataset roots trained on in full (e.g. DAgger rounds: recipes/dagger.py)
     relabel: bool = False  # label every training step with the current scripted expert (gm_rl.data.relabel)
+    tcp_jitter: float = 0.0  # metres: phase-1 steps get their TCP moved by N(0, s^2) and the expert's label there (gm_rl.data.tcp_jitter)
+    tcp_jitter_share: float = 0.5  # the share of each phase-1 batch that --tcp-jitter moves
     init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
     pretrain_batch: int = 64  # single steps per phase-1 batch
@@ -148,6 +150,8 @@ def main(argv=None):
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict, config_changes
     from gm_rl.data import DemoDataset, collect_demos
+    from gm_rl.data.relabel import expert_for
+    from gm_rl.data.tcp_jitter import jitter_tcp
     from gm_rl.policy import init_from_checkpoint, make_policy
     from gm_rl import report as reporting
 
@@ -157,6 +161,8 @@ def main(argv=None):
         if value % world:
             raise ValueError(f"{flag} {value} is the global batch: it must be a multiple of the world size {world}")
     learning_rate(args.lr, 0, 1, args.lr_schedule)  # an unknown --lr-schedule fails before any caching
+    if args.tcp_jitter > 0 and len([e for e in args.env_ids.split(",") if e]) != 1:
+        raise ValueError(f"--tcp-jitter labels moved steps with one task's expert; --env-ids {args.env_ids!r} names several")
     run = Path(args.out) / args.run_name
     run.mkdir(parents=True, exist_ok=True)
     cfg = recipe_config(args)
@@ -189,14 +195,15 @@ def main(argv=None):
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
-        episodes += cache_dataset(ds, policy, idx, progress=lead, relabel=args.relabel)
+        episodes += cache_dataset(ds, policy, idx, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
     for root in [r for r in args.extra_data.split(",") if r]:
         ds = DemoDataset(root)
         if lead:
             print(f"extra data {root}: {ds}")
-        episodes += cache_dataset(ds, policy, progress=lead, relabel=args.relabel)
+        episodes += cache_dataset(ds, policy, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0)
         subtasks += [m["num_subtasks"] for m in ds.metas]
+    jitter_expert = expert_for(datasets[env_ids[0]]) if args.tcp_jitter > 0 else None
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     policy.to(device)
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -237,6 +244,9 @@ def main(argv=None):
             stage = 0
             batch = sample_steps(episodes, list(range(len(episodes))), args.pretrain_batch,
                                  torch.Generator().manual_seed(iter_seed))
+            if jitter_expert is not None:
+                batch = jitter_tcp(batch, jitter_expert, args.tcp_jitter, args.tcp_jitter_share,
+                                   torch.Generator().manual_seed(iter_seed + 1))
             losses, steps = trainer.single_step(batch), batch.shape[0]
         else:  # phase 2: whole episodes, the memory threaded through time, with the curriculum
             stage = curriculum_stage(args.curriculum, it - args.pretrain_iterations, args.iterations)
