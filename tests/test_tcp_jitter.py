@@ -104,3 +104,11 @@ def test_on_a_real_rollout_the_proprio_tcp_is_the_experts_tcp_and_zero_jitter_is
     held = steps[("privileged", "is_grasped")].reshape(-1).bool()
     assert held.sum() > 5
     assert torch.allclose(moved["action_chunk"][held, 0, :3], roll["action"][held, :3].float(), atol=1e-5)
+
+
+def test_the_recipe_refuses_jitter_over_several_tasks(tmp_path):
+    """One expert labels the moved steps, so --tcp-jitter over two tasks fails before any caching."""
+    from test_bc_recipe import load_recipe
+
+    with pytest.raises(ValueError, match="names several"):
+        load_recipe().main(["--env-ids", "GM-HiddenBin-v1,GM-PutBack-v1", "--tcp-jitter", "0.02", "--out", str(tmp_path)])
