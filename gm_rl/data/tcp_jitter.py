@@ -14,10 +14,14 @@ pointer's offsets are measured from) and in the expert's privileged input; the p
 ``target_offset`` (object - TCP, goal - TCP) follows. What does not: the images (the arm is drawn
 where it was), the joint angles, the object poses. The scripted experts' position action depends
 on the TCP only through those offsets (and, while an object is held, not at all: the carry moves
-the held object), so the new label is the label of a state the policy can be in. The images
-disagreeing with the proprio is the price; the policy learns to trust the proprio's TCP, which is
-exact at inference too. Off by default (``--tcp-jitter`` in ``recipes/bc_curriculum.py``); beyond
-the paper.
+the held object), so the new label is the label of a state the policy can be in. The price is
+that the images and joint angles disagree with the proprio's TCP on the moved steps.
+
+Measured (docs/RESULTS.md, session 11): with ``--tcp-jitter 0.02`` the HiddenBin policy did worse,
+not better (3% against 10% at 2 sub-tasks, and 3% against 20% after one DAgger round). In the
+traces the pointer's object error (~2 cm) was larger than the grasp allows, and jitter does not
+change that error. Off by
+default (``--tcp-jitter`` in ``recipes/bc_curriculum.py``); beyond the paper.
 """
 from __future__ import annotations
 
