@@ -414,13 +414,13 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
 
     encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
-    keep = expert_for(dataset).in_keys if expert_inputs else ()
-    expert = expert_for(dataset) if relabel else None
+    expert = expert_for(dataset) if relabel or expert_inputs else None
+    keep = expert.in_keys if expert_inputs else ()
     indices = range(len(dataset)) if indices is None else indices
     out = []
     for i in tqdm(list(indices), desc="caching encoder outputs", disable=not progress):
         episode = dataset.episode(i)
-        if expert is not None:
+        if relabel:
             relabel_actions(episode, expert)
         out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon, keep=keep))
     return out
