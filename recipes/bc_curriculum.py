@@ -161,12 +161,12 @@ def main(argv=None):
         if value % world:
             raise ValueError(f"{flag} {value} is the global batch: it must be a multiple of the world size {world}")
     learning_rate(args.lr, 0, 1, args.lr_schedule)  # an unknown --lr-schedule fails before any caching
-    if args.tcp_jitter > 0 and len([e for e in args.env_ids.split(",") if e]) != 1:
+    env_ids = [e for e in args.env_ids.split(",") if e]
+    if args.tcp_jitter > 0 and len(env_ids) != 1:
         raise ValueError(f"--tcp-jitter labels moved steps with one task's expert; --env-ids {args.env_ids!r} names several")
     run = Path(args.out) / args.run_name
     run.mkdir(parents=True, exist_ok=True)
     cfg = recipe_config(args)
-    env_ids = [e for e in args.env_ids.split(",") if e]
     if lead:
         (run / "config.json").write_text(json.dumps({"args": asdict(args), "config": as_dict(cfg)}, indent=2))
     started = time.time()
