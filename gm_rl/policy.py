@@ -40,7 +40,7 @@ from tensordict.nn import TensorDictSequential
 
 from gm_rl.config import Config, check_variants
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
-from gm_rl.modules.action_prior import PRIOR, PointerActionPrior
+from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, StateActionPrior
 from gm_rl.modules.backbone import Backbone, CausalTransformer
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
@@ -73,6 +73,17 @@ def proprio_dim_of(env) -> int:
     if ("obs", "proprio") not in spec.keys(True, True):
         raise KeyError("make_policy(env=...) needs ('obs','proprio') in the env's observation spec")
     return int(spec["obs", "proprio"].shape[-1])
+
+
+def make_prior(config: Config, tau) -> PointerActionPrior:
+    """The action prior of ``config.policy.prior_context``: on the backbone's context or on the state."""
+    p = config.policy
+    if p.prior_context == "backbone":
+        return PointerActionPrior(config.uma.llm_dim, action_dim=p.action_dim)
+    if p.prior_context == "state":
+        return StateActionPrior(config.uma.llm_dim, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
+                                action_dim=p.action_dim)
+    raise ValueError(f"PolicyConfig.prior_context must be 'backbone' or 'state', got {p.prior_context!r}")
 
 
 def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: int | None = None) -> TensorDictSequential:
@@ -114,10 +125,10 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
-                        relation=p.pointer_relation, goal_looks=p.pointer_goal_looks)] if pointer else []) + [
+                        relation=p.pointer_relation, goal_looks=p.pointer_goal_looks, hard=p.pointer_hard)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
-    ] + ([PointerActionPrior(d, action_dim=p.action_dim)] if prior else []) + [
+    ] + ([make_prior(config, tau)] if prior else []) + [
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
                             p.diffusion_prediction, p.noise_samples, prior_key=PRIOR if prior else None,
                             sample_residual=p.residual),

@@ -70,14 +70,53 @@ class PointerActionPrior(TensorDictModuleBase):
             self.net[-1].bias[:3] = 1.0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        context, offset = tensordict.get(("policy", "context")), tensordict.get(("policy", "target_offset"))
-        offset = offset.to(context.dtype)
+        return self.act(tensordict, tensordict.get(("policy", "context")))
+
+    def act(self, tensordict: TensorDictBase, context: torch.Tensor) -> TensorDictBase:
+        """The prior's action from ``context`` [B,d] and the pointer's offsets."""
+        offset = tensordict.get(("policy", "target_offset")).to(context.dtype)
         out = self.net(torch.cat([context, fourier(offset), fine_features(offset)], -1))
         a, b, c, rest = out[:, :3], out[:, 3:6], out[:, 6:9], out[:, 9:]
         position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
         tensordict.set(("policy", "prior_position"), position)
         tensordict.set(PRIOR, torch.cat([position.clamp(-1.0, 1.0), torch.tanh(rest)], -1))
         return tensordict
+
+
+class StateActionPrior(PointerActionPrior):
+    """The same prior conditioned on the robot's state and the task instead of the backbone's context
+    (``PolicyConfig.prior_context = "state"``; beyond the paper).
+
+    Why: the scripted expert's action is a function of few quantities: the object and goal offsets,
+    the TCP pose, the gripper's opening, and which sub-task runs. Acting with the expert's function
+    on the encoder's centroid of the named cube (about 1 cm off, the true goal) succeeds in 20 of 20
+    episodes at 2 sub-tasks (docs/RESULTS.md, session 12), so those inputs suffice. The backbone's
+    context also carries every image token, and a prior fitted on it from ~20k demonstration steps
+    can key on features that shift closed loop. This prior sees only the pointer's offsets, the
+    proprio token Z_S and the instruction with the sub-task index; the memory still reaches it
+    through the pointer (its tokens are read after UMA). This is the keypoint-to-action split of
+    object-centric policies (e.g. Manuelli et al. 2019's kPAM, Florence et al. 2019's dense
+    descriptors for control): perception names the points, a small controller acts on them.
+
+    Keys: reads ``("policy","z_s")`` [B,1,d], ``("task","text_embedding")`` [B,D_text], tau [B,1] and
+    ``("policy","target_offset")`` [B,6]; writes what ``PointerActionPrior`` writes.
+    """
+
+    def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
+                 hidden: int = 128, action_dim: int = 7):
+        super().__init__(dim, hidden, action_dim)
+        self.in_keys = [("policy", "z_s"), ("task", "text_embedding"), subtask_key, ("policy", "target_offset")]
+        self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
+        self.state = nn.Sequential(nn.Linear(dim + text_dim + 2 * time_bands, dim), nn.ReLU(), nn.Linear(dim, dim))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        from gm_rl.encodings import pe_time
+
+        z_s = tensordict.get(("policy", "z_s")).flatten(-2)
+        tau = tensordict.get(self.subtask_key).reshape(-1)
+        text = tensordict.get(("task", "text_embedding")).to(z_s.dtype)
+        context = self.state(torch.cat([z_s, text, pe_time(tau, 2 * self.time_bands, self.t_max).to(z_s.dtype)], -1))
+        return self.act(tensordict, context)
 
 
 def prior_loss(prior: torch.Tensor, position: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,

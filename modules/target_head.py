@@ -117,6 +117,8 @@ class TargetPointer(TensorDictModuleBase):
     distance to the goal the pointer chose (``_goal_distance``). Looks alone cannot tell two
     identical cubes apart, and GM-HiddenBin-v1's pick_place names the one nearer to the marker; a
     distance to the goal is relational, so it does not bring back the memorised absolute layout.
+    ``hard=True`` (``PolicyConfig.pointer_hard``): in eval mode each pointer takes its highest-scoring
+    token alone (training keeps the softmax, which the offsets' loss needs).
     ``goal_looks=True`` (``PolicyConfig.pointer_goal_looks``) adds the same appearance features to
     the goal keys, which otherwise see only the UMA token: pick_place names its marker by colour.
 
@@ -129,8 +131,9 @@ class TargetPointer(TensorDictModuleBase):
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 relation: bool = False, goal_looks: bool = False):
+                 relation: bool = False, goal_looks: bool = False, hard: bool = False):
         super().__init__()
+        self.hard = hard
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
@@ -170,6 +173,9 @@ class TargetPointer(TensorDictModuleBase):
             looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))
         object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5
         attention = torch.stack([object_logits.masked_fill(~mask, -1e9).softmax(-1), goal_attention], 1)  # [B,2,N_o]
+        if self.hard and not self.training:
+            # a softmax mix puts a share of the offset on other tokens: 5% on a token 40 cm away is 2 cm
+            attention = torch.nn.functional.one_hot(attention.argmax(-1), n).to(attention.dtype)
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
         offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
         features = fourier(offset)

@@ -125,3 +125,37 @@ def test_dagger_rollouts_take_the_training_overrides():
 
     assert learner_overrides(["--no-wandb", "--set", "policy.residual=False", "--extra-data", "a,b", "--set", "x.y=1"]) \
         == ["policy.residual=False", "x.y=1"]
+
+
+def test_state_prior_reads_the_state_and_task_not_the_backbone_context():
+    from gm_rl.config import get_config
+    from gm_rl.modules.action_prior import StateActionPrior
+    from gm_rl.policy import find_module, make_policy
+
+    prior = StateActionPrior(8, text_dim=6, time_bands=2, t_max=50, subtask_key=("task", "subtask"))
+    assert ("policy", "context") not in prior.in_keys
+    td = TensorDict({("policy", "z_s"): torch.randn(3, 1, 8), ("task", "text_embedding"): torch.randn(3, 6),
+                     ("task", "subtask"): torch.zeros(3, 1, dtype=torch.int64),
+                     ("policy", "target_offset"): torch.randn(3, 6)}, [3])
+    out = prior(td)
+    # it starts like PointerActionPrior: head for the object
+    torch.testing.assert_close(out[PRIOR][:, :3], td["policy", "target_offset"][:, :3].clamp(-1, 1))
+    td2 = td.clone().set(("policy", "context"), torch.randn(3, 8))  # a context it must not read
+    torch.testing.assert_close(prior(td2)[PRIOR], out[PRIOR])
+    # the prior depends on the state: train it to read the sub-task index
+    opt = torch.optim.Adam(prior.parameters(), lr=1e-2)
+    tau = torch.tensor([[0], [1], [0]])
+    td.set(("task", "subtask"), tau)
+    target = torch.zeros(3, 7)
+    target[:, 6] = tau.reshape(-1).float() * 2 - 1  # gripper: open at sub-task 1, closed at 0
+    for _ in range(200):
+        out = prior(td)
+        loss = prior_loss(out[PRIOR], out["policy", "prior_position"], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert (prior(td)[PRIOR][:, 6] * target[:, 6] > 0.5).all()
+    policy = make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.prior_context": "state"}))
+    assert isinstance(find_module(policy, PointerActionPrior), StateActionPrior)
+    with pytest.raises(ValueError, match="prior_context"):
+        make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.prior_context": "images"}))

@@ -124,3 +124,29 @@ def test_make_policy_picks_the_grounding_head():
     assert heads(**{"policy.target_head": "mlp"}) == ["TargetHead"]
     assert heads(**{"policy.memory_type": "token2d"}) == ["TargetHead"]  # no object tokens to point at
     assert heads(**{"policy.lambda_target": 0.0}) == []
+
+
+def test_hard_pointer_takes_its_best_token_at_inference_and_keeps_the_softmax_in_training():
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hard=True)
+    td = TensorDict({
+        ("uma", "q_obs"): torch.randn(1, 3, 16),
+        ("objects", "centroid"): torch.tensor([[[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.4]]]),
+        ("objects", "mask"): torch.tensor([[True, True, True]]),
+        ("objects", "count"): torch.tensor([[4, 9, 3]]),
+        ("live", "color"): torch.rand(1, 5, 3),
+        ("live", "group"): torch.tensor([[0, 0, 1, 2, -1]]),
+        ("obs", "proprio"): torch.zeros(1, 25),
+        ("task", "text_embedding"): torch.randn(1, 8),
+        ("task", "subtask"): torch.zeros(1, 1, dtype=torch.int64),
+    }, [1])
+    soft = pointer.train()(td.clone())["policy", "target_attention"]
+    assert (soft > 0).all() and (soft < 1).all()
+    hard = pointer.eval()(td.clone())
+    att = hard["policy", "target_attention"]
+    torch.testing.assert_close(att.argmax(-1), soft.argmax(-1))
+    assert set(att.flatten().tolist()) == {0.0, 1.0}
+    centroid = td["objects", "centroid"][0] / 0.1  # the TCP sits at the origin
+    torch.testing.assert_close(hard["policy", "target_offset"][0, :3], centroid[soft[0, 0].argmax()])
