@@ -122,6 +122,7 @@ class PolicyConfig:
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)
     prior_context: str = "backbone"  # the prior reads "backbone" (the backbone's context) | "state" (Z_S, instruction, tau: StateActionPrior)
+    pointer_hue: bool = False  # the object pointer's keys also see each token's hue (yellow vs orange under shading)
     pointer_hard: bool = False  # at inference the pointer takes its highest-scoring token instead of the softmax mix
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)

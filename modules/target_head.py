@@ -59,6 +59,21 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
 
 
+def hue_features(colour: torch.Tensor) -> torch.Tensor:
+    """Colour [..., 3] rgb in [0, 1] -> [..., 4]: chroma * (cos, sin) of the hue, chroma, value.
+
+    The renderer's shading compresses the palette: yellow and orange cubes come out as about
+    (0.72, 0.68, 0.26) and (0.76, 0.56, 0.20), close in rgb, but 16 degrees apart in hue (55 vs 39),
+    which shading (a brightness scale) leaves unchanged. Chroma weights the hue, which is undefined
+    for grey (the bins, the table, a white cube)."""
+    value, _ = colour.max(-1)
+    chroma = value - colour.min(-1).values
+    r, g, b = colour.unbind(-1)
+    # the hexagonal hue of HSV, as an angle: atan2(sqrt(3) (g - b), 2r - g - b)
+    angle = torch.atan2(3 ** 0.5 * (g - b), 2 * r - g - b)
+    return torch.stack([chroma * angle.cos(), chroma * angle.sin(), chroma, value], -1)
+
+
 def _zero_mlp(width: int, dim: int) -> nn.Sequential:
     """A 2-layer MLP [..., width] -> [..., dim] whose output layer starts at zero: a term added to a
     pointer's keys through it leaves a loaded pointer's choices unchanged until it is trained."""
@@ -117,6 +132,8 @@ class TargetPointer(TensorDictModuleBase):
     distance to the goal the pointer chose (``_goal_distance``). Looks alone cannot tell two
     identical cubes apart, and GM-HiddenBin-v1's pick_place names the one nearer to the marker; a
     distance to the goal is relational, so it does not bring back the memorised absolute layout.
+    ``hue=True`` (``PolicyConfig.pointer_hue``): the object keys also see each token's hue
+    (``hue_features``), which tells apart palette colours that shading brings close in rgb.
     ``hard=True`` (``PolicyConfig.pointer_hard``): in eval mode each pointer takes its highest-scoring
     token alone (training keeps the softmax, which the offsets' loss needs).
     ``goal_looks=True`` (``PolicyConfig.pointer_goal_looks``) adds the same appearance features to
@@ -131,7 +148,7 @@ class TargetPointer(TensorDictModuleBase):
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 relation: bool = False, goal_looks: bool = False, hard: bool = False):
+                 relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False):
         super().__init__()
         self.hard = hard
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
@@ -148,6 +165,7 @@ class TargetPointer(TensorDictModuleBase):
         self.embed = nn.Sequential(nn.Linear(6 * 9, dim), nn.ReLU(), nn.Linear(dim, dim))
         self.relation = _zero_mlp(9, dim) if relation else None
         self.goal_looks = _zero_mlp(5, dim) if goal_looks else None
+        self.hue = _zero_mlp(4, dim) if hue else None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -163,6 +181,8 @@ class TargetPointer(TensorDictModuleBase):
         count = tensordict.get(("objects", "count")).to(tokens.dtype).reshape(b, n, 1)
         appearance = torch.cat([colour, centroid[..., 2:] * 10, (count + 1).log() / 5], -1)
         looks = self.appearance(appearance)
+        if self.hue is not None:
+            looks = looks + self.hue(hue_features(colour))
         queries = self.query(cond).view(b, 2, d)
         goal_keys = self.key(tokens)
         if self.goal_looks is not None:

@@ -150,3 +150,24 @@ def test_hard_pointer_takes_its_best_token_at_inference_and_keeps_the_softmax_in
     assert set(att.flatten().tolist()) == {0.0, 1.0}
     centroid = td["objects", "centroid"][0] / 0.1  # the TCP sits at the origin
     torch.testing.assert_close(hard["policy", "target_offset"][0, :3], centroid[soft[0, 0].argmax()])
+
+
+def test_hue_features_separate_shaded_yellow_from_orange_and_ignore_brightness():
+    from gm_rl.modules.target_head import hue_features
+
+    yellow, orange = torch.tensor([0.72, 0.68, 0.26]), torch.tensor([0.76, 0.56, 0.20])  # as rendered
+    angle = lambda c: torch.atan2(hue_features(c)[1], hue_features(c)[0])  # noqa: E731
+    assert angle(yellow) - angle(orange) > 0.25  # about 16 degrees apart
+    torch.testing.assert_close(angle(yellow * 0.6), angle(yellow))  # shading scales brightness, not hue
+    grey = hue_features(torch.tensor([0.5, 0.5, 0.5]))
+    torch.testing.assert_close(grey, torch.tensor([0.0, 0.0, 0.0, 0.5]))  # no hue without chroma
+
+
+def test_hue_switch_starts_as_the_pointer_without_it():
+    torch.manual_seed(0)
+    plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
+    torch.manual_seed(0)
+    hued = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hue=True)
+    hued.load_state_dict(plain.state_dict(), strict=False)
+    td, _ = _twin_scenes(4, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(hued(td.clone())["policy", "target_attention"], plain(td.clone())["policy", "target_attention"])
