@@ -18,22 +18,23 @@ def test_target_offsets_are_in_controller_steps_and_clipped():
     torch.testing.assert_close(out, torch.tensor([1.0, 0, 0, 5.0, 0, 0]))
 
 
+def _three_tokens(centroid, mask, count, group):
+    """One frame of 3 object tokens (metres, the TCP at the origin) over 5 live Gaussians."""
+    from tensordict import TensorDict
+
+    return TensorDict({
+        ("uma", "q_obs"): torch.randn(1, 3, 16), ("objects", "centroid"): torch.tensor([centroid]),
+        ("objects", "mask"): torch.tensor([mask]), ("objects", "count"): torch.tensor([count]),
+        ("live", "color"): torch.rand(1, 5, 3), ("live", "group"): torch.tensor([group]),
+        ("obs", "proprio"): torch.zeros(1, 25), ("task", "text_embedding"): torch.randn(1, 8),
+        ("task", "subtask"): torch.zeros(1, 1, dtype=torch.int64),
+    }, [1])
+
+
 def test_pointer_offsets_follow_the_chosen_token_and_the_loss_rewards_the_right_choice():
     torch.manual_seed(0)
     pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
-    from tensordict import TensorDict
-
-    td = TensorDict({
-        ("uma", "q_obs"): torch.randn(1, 3, 16),
-        ("objects", "centroid"): torch.tensor([[[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [9.0, 9.0, 9.0]]]),
-        ("objects", "mask"): torch.tensor([[True, True, False]]),
-        ("objects", "count"): torch.tensor([[4, 9, 0]]),
-        ("live", "color"): torch.rand(1, 5, 3),
-        ("live", "group"): torch.tensor([[0, 0, 1, 1, -1]]),
-        ("obs", "proprio"): torch.zeros(1, 25),
-        ("task", "text_embedding"): torch.randn(1, 8),
-        ("task", "subtask"): torch.zeros(1, 1, dtype=torch.int64),
-    }, [1])
+    td = _three_tokens([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [9.0, 9.0, 9.0]], [True, True, False], [4, 9, 0], [0, 0, 1, 1, -1])
     pointer(td)
     att = td["policy", "target_attention"]
     assert att[0, :, 2].abs().max() < 1e-6  # a masked token is never chosen
@@ -127,21 +128,9 @@ def test_make_policy_picks_the_grounding_head():
 
 
 def test_hard_pointer_takes_its_best_token_at_inference_and_keeps_the_softmax_in_training():
-    from tensordict import TensorDict
-
     torch.manual_seed(0)
     pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hard=True)
-    td = TensorDict({
-        ("uma", "q_obs"): torch.randn(1, 3, 16),
-        ("objects", "centroid"): torch.tensor([[[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.4]]]),
-        ("objects", "mask"): torch.tensor([[True, True, True]]),
-        ("objects", "count"): torch.tensor([[4, 9, 3]]),
-        ("live", "color"): torch.rand(1, 5, 3),
-        ("live", "group"): torch.tensor([[0, 0, 1, 2, -1]]),
-        ("obs", "proprio"): torch.zeros(1, 25),
-        ("task", "text_embedding"): torch.randn(1, 8),
-        ("task", "subtask"): torch.zeros(1, 1, dtype=torch.int64),
-    }, [1])
+    td = _three_tokens([[0.1, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.4]], [True, True, True], [4, 9, 3], [0, 0, 1, 2, -1])
     soft = pointer.train()(td.clone())["policy", "target_attention"]
     assert (soft > 0).all() and (soft < 1).all()
     hard = pointer.eval()(td.clone())
