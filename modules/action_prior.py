@@ -97,6 +97,7 @@ class StateActionPrior(PointerActionPrior):
     through the pointer (its tokens are read after UMA). This is the keypoint-to-action split of
     object-centric policies (e.g. Manuelli et al. 2019's kPAM, Florence et al. 2019's dense
     descriptors for control): perception names the points, a small controller acts on them.
+    Measured (session 12): it did not beat the backbone prior (27% vs 50% with the memory off, one run each).
 
     Keys: reads ``("policy","z_s")`` [B,1,d], ``("task","text_embedding")`` [B,D_text], tau [B,1] and
     ``("policy","target_offset")`` [B,6]; writes what ``PointerActionPrior`` writes.

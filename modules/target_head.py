@@ -133,9 +133,11 @@ class TargetPointer(TensorDictModuleBase):
     identical cubes apart, and GM-HiddenBin-v1's pick_place names the one nearer to the marker; a
     distance to the goal is relational, so it does not bring back the memorised absolute layout.
     ``hue=True`` (``PolicyConfig.pointer_hue``): the object keys also see each token's hue
-    (``hue_features``), which tells apart palette colours that shading brings close in rgb.
+    (``hue_features``), which tells apart palette colours that shading brings close in rgb. Measured
+    (session 12): after 600 fine-tuning steps it had not fixed a yellow-vs-orange confusion.
     ``hard=True`` (``PolicyConfig.pointer_hard``): in eval mode each pointer takes its highest-scoring
-    token alone (training keeps the softmax, which the offsets' loss needs).
+    token alone (training keeps the softmax, which the offsets' loss needs). Measured (session 12):
+    33% -> 53% at 2 sub-tasks with the memory on, unchanged (50%) with it off.
     ``goal_looks=True`` (``PolicyConfig.pointer_goal_looks``) adds the same appearance features to
     the goal keys, which otherwise see only the UMA token: pick_place names its marker by colour.
 
