@@ -45,6 +45,12 @@ def target_offsets(target_pose: torch.Tensor, goal_pos: torch.Tensor, tcp_pos: t
     return out.clamp(-CLIP, CLIP)
 
 
+def target_body(object_pose: torch.Tensor, target_pose: torch.Tensor) -> torch.Tensor:
+    """The body id (k+1 for object k; 0 is the background) of the sub-task's object, the object at
+    the target pose: object_pose [...,K,7|3], target_pose [...,7|3] -> [...] int64."""
+    return (object_pose[..., :3] - target_pose[..., None, :3]).norm(dim=-1).argmin(-1) + 1
+
+
 def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.Tensor, target_pose: torch.Tensor,
                 num_slots: int) -> torch.Tensor:
     """The object token of the sub-task's object (the pointer's classification label).
@@ -53,7 +59,7 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     (0: background, k+1: object k); object_pose [T,K,7] and target_pose [T,7] privileged (the target
     *is* one of the objects) -> [T] int64: the slot holding most of the target's Gaussians, -1 if none.
     """
-    body = (object_pose[..., :3] - target_pose[:, None, :3]).norm(dim=-1).argmin(-1) + 1  # [T]
+    body = target_body(object_pose, target_pose)  # [T]
     mine = (body_id == body[:, None]) & (group >= 0)
     counts = torch.nn.functional.one_hot(group.clamp(min=0), num_slots).mul(mine.unsqueeze(-1)).sum(1)  # [T,S]
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))

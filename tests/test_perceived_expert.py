@@ -2,7 +2,8 @@
 import pytest
 import torch
 
-from gm_rl.envs.experts.perceived import PerceivedExpert, dense_centroid, target_body
+from gm_rl.envs.experts.perceived import PerceivedExpert, dense_centroid
+from gm_rl.modules.target_head import target_body
 
 
 def _camera_above(b=1, h=8, w=8, height=1.0, f=8.0):

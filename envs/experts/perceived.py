@@ -27,14 +27,10 @@ import torch
 from tensordict import TensorDictBase
 
 from gm_rl.envs.experts.base import ScriptedExpert
+from gm_rl.modules.target_head import target_body, target_slot
 
 MODES = ("true", "sampled", "dense")
 OBS = [("obs", k) for k in ("rgb", "depth", "segmentation", "intrinsics", "cam2world")]
-
-
-def target_body(object_pose: torch.Tensor, target_pose: torch.Tensor) -> torch.Tensor:
-    """The body id (k+1 for object k) of the sub-task's object: object_pose [B,K,7], target_pose [B,7] -> [B]."""
-    return (object_pose[..., :3] - target_pose[:, None, :3]).norm(dim=-1).argmin(-1) + 1
 
 
 def dense_centroid(depth, intrinsics, cam2world, body_segmentation, body):
@@ -78,24 +74,22 @@ class PerceivedExpert(ScriptedExpert):
         """Forget the last estimate (call between episodes)."""
         self.last = None
 
-    def sampled_centroid(self, td: TensorDictBase, body: torch.Tensor):
-        """The centroid of the target's token among the encoder's live Gaussians -> ([B,3], seen [B])."""
+    def sampled_centroid(self, td: TensorDictBase, target: torch.Tensor):
+        """The centroid of the token of the object at ``target`` [B,7] among the encoder's live
+        Gaussians -> ([B,3], seen [B])."""
         from gm_rl.modules.gaussian_labeler import GaussianLabeler
-        from gm_rl.modules.target_head import target_slot
 
         x = td.select(*OBS, ("privileged", "segmentation"), ("privileged", "object_pose")).clone()
         GaussianLabeler()(self.encoder(x))
-        pose = x.get(("privileged", "object_pose")).float()
-        target = torch.gather(pose, 1, (body - 1).view(-1, 1, 1).expand(-1, 1, pose.shape[-1])).squeeze(1)
-        slot = target_slot(x.get(("live", "group")), x.get(("live", "label", "body_id")), pose, target,
-                           self.encoder.cfg.max_objects)
+        slot = target_slot(x.get(("live", "group")), x.get(("live", "label", "body_id")),
+                           x.get(("privileged", "object_pose")).float(), target, self.encoder.cfg.max_objects)
         centroid = x.get(("objects", "centroid"))[torch.arange(slot.shape[0]), slot.clamp(min=0)]
         return centroid, slot >= 0
 
     def act(self, td: TensorDictBase) -> torch.Tensor:
         true = td.get(("privileged", "target_pose")).float()
         body = target_body(td.get(("privileged", "object_pose")).float(), true)
-        estimates = {"sampled": self.sampled_centroid(td, body),
+        estimates = {"sampled": self.sampled_centroid(td, true),
                      "dense": dense_centroid(td.get(("obs", "depth")), td.get(("obs", "intrinsics")), td.get(("obs", "cam2world")),
                                              td.get(("privileged", "segmentation")), body)}
         distance = (true[:, :3] - td.get(("privileged", "tcp_pose"))[:, :3].float()).norm(dim=-1, keepdim=True)
@@ -107,8 +101,7 @@ class PerceivedExpert(ScriptedExpert):
             return self.expert.act(td)
         estimate, seen = estimates[self.mode]
         estimate = estimate - self.bias
-        if self.last is None:
-            self.last = torch.where(seen.unsqueeze(-1), estimate, true[:, :3])  # never seen yet: nothing better
-        self.last = torch.where(seen.unsqueeze(-1), estimate, self.last)
+        previous = true[:, :3] if self.last is None else self.last  # never seen yet: nothing better
+        self.last = torch.where(seen.unsqueeze(-1), estimate, previous)
         perceived = td.clone(False).set(("privileged", "target_pose"), torch.cat([self.last, true[:, 3:]], -1))
         return self.expert.act(perceived)

@@ -19,8 +19,8 @@ that the images and joint angles disagree with the proprio's TCP on the moved st
 
 Measured (docs/RESULTS.md, session 11): with ``--tcp-jitter 0.02`` the HiddenBin policy did worse,
 not better (3% against 10% at 2 sub-tasks, and 3% against 20% after one DAgger round). In the
-traces the pointer's object error (~2 cm) was larger than the grasp allows, and jitter does not
-change that error. Off by default (``--tcp-jitter`` in ``recipes/bc_curriculum.py``); beyond the
+traces the pointer's object error was ~2 cm, and jitter does not change that error (session 12
+found the grasp tolerates the encoder's ~1 cm; the rest came from the pointer's softmax mix). Off by default (``--tcp-jitter`` in ``recipes/bc_curriculum.py``); beyond the
 paper.
 """
 from __future__ import annotations
