@@ -315,7 +315,12 @@ class SequenceBC:
         td.set("write_memory", torch.zeros(b, 1, dtype=torch.bool, device=self.device))  # nothing reads a write
         td = self.forward_step(td)
         zero = torch.zeros((), device=self.device)
-        losses = self._reduce({**self._head_parts(td), **{k: (zero, zero) for k in MEMORY_TERMS}})
+        parts = self._head_parts(td)
+        p = self.cfg.policy
+        if p.stale_subtask_share > 0:
+            stale = self._stale_completion_parts(batch, p.stale_subtask_share, p.stale_subtask_window)
+            parts["complete"] = tuple(a + b for a, b in zip(parts["complete"], stale))
+        losses = self._reduce({**parts, **{k: (zero, zero) for k in MEMORY_TERMS}})
         self._optimize(self.weighted(losses))
         totals = torch.stack([losses[k].detach().float() for k in LOSS_TERMS])
         if self.world > 1:
@@ -323,6 +328,20 @@ class SequenceBC:
         out = {k: float(v) for k, v in zip(LOSS_TERMS, totals)}
         out["loss"] = float(self.weighted(out))
         return out
+
+    def _stale_completion_parts(self, batch: TensorDictBase, share: float, window: int):
+        """L_complete's (numerator, denominator) on ``stale_subtask_steps``: the head should fire there.
+        These positives are common (a share of the batch, not one step per sub-task), so they get no
+        positive weight; their denominator joins the event steps'."""
+        stale = stale_subtask_steps(batch, share, window)
+        if stale is None:
+            zero = torch.zeros((), device=self.device)
+            return zero, zero
+        n = stale.shape[0]
+        stale.set("memory", self.memory.initial_state(n, device=self.device))
+        stale.set("write_memory", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
+        logit = self.forward_step(stale).get(("policy", "completion_logit"))
+        return CompletionHead.loss(logit, torch.ones_like(logit), stale.get("mask"), pos_weight=1.0, parts=True)
 
     def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int):
         """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory)."""
@@ -386,16 +405,43 @@ def _find_encoder(policy):
 
 def sample_steps(episodes: list, pool: list, batch_size: int, generator: torch.Generator) -> TensorDictBase:
     """``batch_size`` single steps [B] drawn uniformly over the steps of cached episodes ``pool``
-    (indices into ``episodes``), with ``step_count`` [B,1] = each step's index in its episode."""
+    (indices into ``episodes``), with ``step_count`` [B,1] = each step's index in its episode and
+    ``steps_in_subtask`` [B,1] = steps since its sub-task began (0 on the first step of a sub-task)."""
     lengths = torch.tensor([episodes[i].shape[0] for i in pool], dtype=torch.float64)
     picks = torch.multinomial(lengths, batch_size, replacement=True, generator=generator)
     steps = []
     for p in picks.tolist():
-        t = int(torch.randint(episodes[pool[p]].shape[0], (1,), generator=generator))
-        step = episodes[pool[p]][t]
+        episode = episodes[pool[p]]
+        t = int(torch.randint(episode.shape[0], (1,), generator=generator))
+        step = episode[t]
         step.set("step_count", torch.tensor([t]))
+        subtask = episode.get(("task", "subtask")).reshape(-1)
+        step.set("steps_in_subtask", torch.tensor([t - int((subtask == subtask[t]).nonzero()[0])]))
         steps.append(step)
     return torch.stack(steps)
+
+
+def stale_subtask_steps(batch: TensorDictBase, share: float, window: int) -> TensorDictBase | None:
+    """Up to ``round(share * B)`` steps of a single-step batch [B] taken in the first ``window`` steps
+    of a sub-task tau >= 1, with ``("task","subtask")`` set one behind (tau - 1, a sub-task already
+    done): [n], or None where the batch has none.
+
+    Why (beyond the paper): the completion label fires on one step per sub-task, and teacher forcing
+    moves tau on at that step, so training never shows the head a state whose sub-task is done while
+    the policy's own tau has not moved. Closed loop that is exactly the state after a missed event,
+    and the head stayed silent there for 56 steps (docs/RESULTS.md, session 13) while the pointer went
+    on serving the finished sub-task. These steps teach it to fire there (``SequenceBC.single_step``,
+    ``policy.stale_subtask_share``); the window keeps them to the states such a lag reaches."""
+    if "steps_in_subtask" not in batch.keys():
+        raise KeyError("stale_subtask_steps needs 'steps_in_subtask' [B,1] in the batch (sample_steps writes it)")
+    subtask = batch.get(("task", "subtask")).reshape(-1)
+    since = batch.get("steps_in_subtask").reshape(-1)
+    eligible = ((subtask >= 1) & (since < window)).nonzero().reshape(-1)[:max(1, round(share * batch.shape[0]))]
+    if eligible.numel() == 0:
+        return None
+    stale = batch[eligible].clone()
+    stale.set(("task", "subtask"), stale.get(("task", "subtask")) - 1)
+    return stale
 
 
 def fit_normalizers(policy, episodes: list) -> None:

@@ -129,6 +129,8 @@ class PolicyConfig:
     lambda_exist: float = 0.0  # beyond the paper: BCE of existence on whether a memory Gaussian is still on its body (losses.existence_loss)
     lambda_propose: float = 0.0  # beyond the paper: L_update on the write's eta = 1 proposal, bodies in view (losses.proposal_loss)
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones
+    stale_subtask_share: float = 0.0  # beyond the paper: share of a single-step batch re-run with tau one behind, the completion head taught to fire (bc.stale_subtask_steps)
+    stale_subtask_window: int = 25  # those steps come from the first N steps after the previous sub-task's completion
 
 
 @dataclass

@@ -10,7 +10,8 @@ Round r, top to bottom (each part resumable; a finished part is never redone):
     with the expert's label (``gm_rl.data.dagger``) in ``<data-dir>/<run-name>/round_<r>``; seeds
     ``--dagger-seed + 1000 r + i`` are disjoint from the demonstrations' (0..) and evaluation's (10000..);
 (2) train ``recipes/bc_curriculum.py`` run ``<run-name>_r<r>`` from the round's policy on the
-    demonstrations plus every round collected so far (DAgger's aggregation);
+    demonstrations plus every round collected so far (DAgger's aggregation), and ``--extra-data``'s
+    rounds of earlier runs;
 (3) after the last round, that recipe evaluates the final policy (``--eval-episodes``).
 Everything the training recipe takes passes through after ``--`` (e.g. ``-- --set policy.memory=False``);
 its ``--set`` overrides also apply to the learner in the rollouts.
@@ -41,6 +42,7 @@ class Args:
     demo_dir: str = "data/demos"
     demos: int = 240
     demo_subtasks: str = "2,3,3,4,5"
+    extra_data: str = ""  # comma list of earlier DAgger rounds (other runs') aggregated with this run's
     pretrain_iterations: int = 600  # per round: single-step iterations on demos + rollouts
     iterations: int = 0  # per round: sequence-mode iterations
     eval_episodes: int = 20  # after the last round (0: none)
@@ -80,6 +82,9 @@ def main(argv=None):
 
     ks = [int(k) for k in args.num_subtasks.split(",")]
     policy_ckpt, rounds = args.init, []
+    earlier = [r for r in args.extra_data.split(",") if r]
+    if "--extra-data" in passthrough:
+        raise ValueError("pass earlier rounds as dagger.py's own --extra-data (before --): after -- it would replace this run's rounds")
     for r in range(args.rounds):
         beta = args.beta * args.beta_decay ** r
         root = Path(args.data_dir) / args.run_name / f"round_{r}"
@@ -96,7 +101,7 @@ def main(argv=None):
             continue
         bc_curriculum.main([
             "--run-name", run_name, "--env-ids", args.env_id, "--no-collect", "--demo-dir", args.demo_dir,
-            "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--extra-data", ",".join(rounds),
+            "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--extra-data", ",".join(earlier + rounds),
             "--init-from", policy_ckpt, "--pretrain-iterations", str(args.pretrain_iterations),
             "--iterations", str(args.iterations), "--ckpt-every", "100", "--out", args.out,
             "--eval-episodes", str(args.eval_episodes if last else 0), "--eval-subtasks", args.eval_subtasks,

@@ -3,7 +3,7 @@ import pytest
 import torch
 from tensordict import NonTensorStack, TensorDict
 
-from gm_rl.bc import SequenceBC, action_chunks, cache_episode, collate, sample_steps
+from gm_rl.bc import SequenceBC, action_chunks, cache_episode, collate, sample_steps, stale_subtask_steps
 from gm_rl.config import as_dict, config_from_dict, get_config
 from gm_rl.losses import moved_bodies, static_bodies, temporal_loss, update_loss
 from gm_rl.memory.state import empty_memory
@@ -280,6 +280,58 @@ def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
     assert after["action"] < before["action"]
     assert before["update"] == before["temporal"] == 0.0
     assert before["target"] == 0.0  # the synthetic episode has no target labels
+
+
+def test_sample_steps_counts_steps_since_the_subtask_began():
+    subtask = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2]).reshape(-1, 1)
+    episode = TensorDict({("task", "subtask"): subtask, "x": torch.arange(8.0)}, [8])
+    batch = sample_steps([episode], [0], 32, torch.Generator().manual_seed(0))
+    start = {0: 0, 1: 3, 2: 5}
+    for t, since, sub in zip(batch["step_count"].reshape(-1), batch["steps_in_subtask"].reshape(-1),
+                             batch["task", "subtask"].reshape(-1)):
+        assert int(since) == int(t) - start[int(sub)]
+
+
+def test_stale_subtask_steps_sets_tau_one_behind_in_the_window():
+    subtask = torch.tensor([0, 1, 1, 2, 2, 0, 1, 2]).reshape(-1, 1)
+    since = torch.tensor([9, 0, 30, 4, 24, 0, 25, 1]).reshape(-1, 1)
+    batch = TensorDict({("task", "subtask"): subtask, "steps_in_subtask": since, "x": torch.arange(8.0)}, [8])
+    stale = stale_subtask_steps(batch, share=1.0, window=25)
+    assert stale["x"].tolist() == [1.0, 3.0, 4.0, 7.0]  # tau >= 1, fewer than 25 steps into it
+    assert stale["task", "subtask"].reshape(-1).tolist() == [0, 1, 1, 1]
+    assert batch["task", "subtask"].reshape(-1).tolist() == subtask.reshape(-1).tolist()  # the batch is untouched
+    assert stale_subtask_steps(batch, share=0.25, window=25).shape == (2,)  # round(0.25 x 8)
+    assert stale_subtask_steps(batch[:1], share=1.0, window=25) is None  # tau 0 only
+    with pytest.raises(KeyError, match="steps_in_subtask"):
+        stale_subtask_steps(batch.exclude("steps_in_subtask"), 0.5, 25)
+
+
+def test_stale_subtask_share_teaches_the_head_to_fire_one_sub_task_late(cfg):
+    """With the switch the completion head learns to fire where tau lags the true sub-task; its loss
+    term then includes those steps."""
+    torch.manual_seed(0)
+    cfg = cfg.replace(**{"policy.stale_subtask_share": 1.0, "policy.stale_subtask_window": 10})
+    policy = make_policy(cfg)
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    batch = sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0))
+    stale = stale_subtask_steps(batch, 1.0, 10)
+    assert stale is not None and (stale["task", "subtask"] == 0).all()
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=3e-3))
+
+    def stale_logit():
+        td = stale.clone()
+        td.set("memory", trainer.memory.initial_state(td.shape[0]))
+        td.set("write_memory", torch.zeros(td.shape[0], 1, dtype=torch.bool))
+        with torch.no_grad():
+            return trainer.forward_step(td).get(("policy", "completion_logit")).mean()
+
+    before = stale_logit()
+    for _ in range(10):
+        torch.manual_seed(2)
+        trainer.single_step(batch)
+    assert stale_logit() > before + 0.5
 
 
 @pytest.mark.parametrize("head", ["mlp", "pointer"])
