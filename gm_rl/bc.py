@@ -41,7 +41,7 @@ from gm_rl.modules.gaussian_labeler import GaussianLabeler
 from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
-from gm_rl.modules.target_head import TargetHead, TargetPointer, pointer_loss, target_offsets, target_slot
+from gm_rl.modules.target_head import TargetHead, TargetPointer, goal_slot, pointer_loss, target_offsets, target_slot
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -99,10 +99,12 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
     if all(k in episode.keys(True, True) for k in TARGET_KEYS):
         tcp = episode.get(("obs", "proprio"))[..., -7:-4].float()
         out.set("target_offset", target_offsets(*(episode.get(k).float() for k in TARGET_KEYS), tcp))
-        if encoder is not None:  # the pointer's label: the token of the sub-task's object
+        if encoder is not None:  # the pointer's labels: the tokens of the sub-task's object and goal
             out.set("target_slot", target_slot(out.get(("live", "group")), out.get(("live", "label", "body_id")),
                                                out.get(("privileged", "object_pose")),
                                                episode.get(("privileged", "target_pose")).float(), encoder.cfg.max_objects))
+            out.set("goal_slot", goal_slot(out.get(("objects", "centroid")), out.get(("objects", "mask")),
+                                           episode.get(("privileged", "goal_pos")).float(), out.get("target_slot")))
     chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
     out.set("action_chunk", chunks)
     out.set("chunk_mask", chunk_mask)
@@ -235,8 +237,10 @@ class SequenceBC:
             zero = torch.zeros((), device=self.device)
             return zero, zero
         if isinstance(self.target, TargetPointer):
+            goal = td.get("goal_slot", None) if self.cfg.policy.pointer_goal_label else None
             return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
-                                td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True)
+                                td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
+                                goal=goal)
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _prior_parts(self, td: TensorDictBase, prior, mask: torch.Tensor):

@@ -65,6 +65,24 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
 
 
+def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor, exclude: torch.Tensor,
+              radius: float = 0.1) -> torch.Tensor:
+    """The object token of the sub-task's goal (the goal pointer's classification label,
+    ``PolicyConfig.pointer_goal_label``): the valid token whose centroid is nearest the goal, other
+    than the sub-task's object's own token.
+
+    centroid [T,N,3] metres, world; mask [T,N]; goal_pos [T,3] (privileged); exclude [T] the object's
+    slot (``target_slot``, -1: none) -> [T] int64, -1 where no token lies within ``radius`` metres.
+    The goal is a point (above a bin, on a marker, on a lid), not a body, so its token is found by
+    distance. On GM-HiddenBin-v1 demonstrations the nearest token is 1-6 cm from the goal, the next
+    8-16 cm (session 13); the object is excluded because a cube set down on its marker becomes the
+    token nearest the marker's goal point."""
+    dist = (centroid - goal_pos.unsqueeze(-2)).norm(dim=-1).masked_fill(~mask.bool(), float("inf"))
+    own = torch.nn.functional.one_hot(exclude.clamp(min=0), centroid.shape[-2]).bool() & (exclude >= 0).unsqueeze(-1)
+    best = dist.masked_fill(own, float("inf")).min(-1)
+    return torch.where(best.values <= radius, best.indices, torch.full_like(best.indices, -1))
+
+
 def hue_features(colour: torch.Tensor) -> torch.Tensor:
     """Colour [..., 3] rgb in [0, 1] -> [..., 4]: chroma * (cos, sin) of the hue, chroma, value.
 
@@ -108,15 +126,17 @@ class TargetHead(TensorDictModuleBase):
 
 
 def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,
-                 mask: torch.Tensor, parts: bool = False):
+                 mask: torch.Tensor, parts: bool = False, goal: torch.Tensor | None = None):
     """``TargetHead.loss`` plus the cross-entropy of the object pointer's choice: attention [B,2,N_o],
-    slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``."""
+    slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``. ``goal`` [B]
+    (``goal_slot``): the goal pointer's token, its cross-entropy added the same way."""
     num, den = TargetHead.loss(pred, label, mask, parts=True)
-    if slot is not None:
-        slot = slot.reshape(-1)
-        has = (slot >= 0) & mask.reshape(-1)
-        chosen = attention[:, 0].gather(1, slot.clamp(min=0).unsqueeze(1)).squeeze(1)
-        num = num + (-(chosen + 1e-6).log() * has).sum()
+    for which, labels in ((0, slot), (1, goal)):
+        if labels is not None:
+            labels = labels.reshape(-1)
+            has = (labels >= 0) & mask.reshape(-1)
+            chosen = attention[:, which].gather(1, labels.clamp(min=0).unsqueeze(1)).squeeze(1)
+            num = num + (-(chosen + 1e-6).log() * has).sum()
     return (num, den) if parts else num / den.clamp(min=1)
 
 

@@ -347,6 +347,7 @@ def test_target_head_learns_the_grounding_offsets(cfg, head):
     episode.set(("privileged", "target_pose"), torch.tensor([0.1, 0.2, 0.02, 1, 0, 0, 0]).expand(t, 7))
     episode.set(("privileged", "goal_pos"), torch.tensor([-0.4, 0.0, 0.9]).expand(t, 3))
     cached = cache_episode(episode, encoder, text, cfg.policy.horizon)
+    assert cached["target_slot"].shape == cached["goal_slot"].shape == (t,)  # the pointer's two classification labels
     tcp = episode.get(("obs", "proprio"))[:, -7:-4]
     label = cached["target_offset"]
     torch.testing.assert_close(label[:, :3], ((torch.tensor([0.1, 0.2, 0.02]) - tcp) / 0.1).clamp(-5, 5))

@@ -1,7 +1,7 @@
 """The grounding auxiliary's pure parts: labels, the pointer's slot label and its loss."""
 import torch
 
-from gm_rl.modules.target_head import TargetPointer, pointer_loss, target_offsets, target_slot
+from gm_rl.modules.target_head import TargetPointer, goal_slot, pointer_loss, target_offsets, target_slot
 
 
 def test_target_slot_is_the_token_holding_most_of_the_named_object():
@@ -49,6 +49,29 @@ def test_pointer_offsets_follow_the_chosen_token_and_the_loss_rewards_the_right_
     # no slot label this step: only the regression counts
     torch.testing.assert_close(pointer_loss(pred, label, wrong, torch.tensor([-1]), mask),
                                pointer_loss(pred, label, right, torch.tensor([-1]), mask))
+
+
+def test_goal_slot_is_the_nearest_valid_token_but_the_object_and_none_beyond_the_radius():
+    centroid = torch.tensor([[0.0, 0, 0], [0.3, 0, 0.05], [0.31, 0, 0.0], [0.3, 0.0, 0.02]]).expand(4, 4, 3)
+    mask = torch.tensor([[True, True, True, True], [True, True, False, True], [True, True, True, True],
+                         [True, False, False, False]])
+    goal = torch.tensor([0.3, 0.0, 0.02]).expand(4, 3)
+    exclude = torch.tensor([-1, -1, 3, -1])  # step 2: token 3 (on the goal point) is the sub-task's object
+    assert goal_slot(centroid, mask, goal, exclude).tolist() == [3, 3, 2, -1]  # step 3: only token 0, 30 cm away
+    assert goal_slot(centroid, mask, goal, exclude, radius=0.5).tolist()[3] == 0
+
+
+def test_pointer_loss_goal_label_rewards_the_right_goal_token():
+    pred, label, mask = torch.zeros(1, 6), torch.zeros(1, 6), torch.ones(1, dtype=torch.bool)
+    right = torch.tensor([[[1.0, 0, 0], [0.0, 0.9, 0.1]]])
+    wrong = torch.tensor([[[1.0, 0, 0], [0.0, 0.1, 0.9]]])
+    slot = torch.tensor([0])
+    assert pointer_loss(pred, label, right, slot, mask, goal=torch.tensor([1])) < pointer_loss(
+        pred, label, wrong, slot, mask, goal=torch.tensor([1]))
+    # without a goal label (None, or -1 this step) the goal pointer's choice costs nothing
+    for goal in (None, torch.tensor([-1])):
+        torch.testing.assert_close(pointer_loss(pred, label, right, slot, mask, goal=goal),
+                                   pointer_loss(pred, label, wrong, slot, mask, goal=goal))
 
 
 def _twin_scenes(b: int, generator: torch.Generator):
