@@ -91,11 +91,15 @@ def _trace_row(step) -> dict | None:
 
 
 def _record(step, length: int) -> dict:
-    """The evaluation record of the episode whose last step is ``step`` []."""
+    """The evaluation record of the episode whose last step is ``step`` []. ``policy_subtask``: the
+    policy's own tau at the end (``SubtaskTracker``; None without one). Below ``subtasks_done`` its
+    completion head missed an event, above it the head fired early."""
+    keys = step.keys(True)
     return dict(
         success=bool(step.get(("next", "success")).any()),
         length=length,
-        subtasks_done=int(step.get(("next", "task", "subtask")).max()) if ("next", "task", "subtask") in step.keys(True) else None,
+        subtasks_done=int(step.get(("next", "task", "subtask")).max()) if ("next", "task", "subtask") in keys else None,
+        policy_subtask=int(step.get(("next", "policy", "subtask")).max()) if ("next", "policy", "subtask") in keys else None,
     )
 
 
@@ -104,7 +108,7 @@ def evaluate(policy, env_factory, episodes: int, *, frames_per_batch: int = 64, 
              workers: int = 0, max_restarts: int = 3, seed: int | None = None, recorder=None) -> dict:
     """Run ``episodes`` full episodes; returns success rate, per-episode records and step traces.
 
-    Returns ``dict(success_rate=float, episodes=[{success, length, subtasks_done}, ...] (``episodes``
+    Returns ``dict(success_rate=float, episodes=[{success, length, subtasks_done, policy_subtask}, ...] (``episodes``
     of them), trace={memory_size, eta, inserted, pruned, episode: one entry per step of the counted
     episodes})``, ``trace["episode"]`` indexing ``episodes``.
 

@@ -31,6 +31,8 @@ def test_tiny_end_to_end_run_and_resume(tmp_path):
     results = recipe.main(common + ["--iterations", "1"])
     run = tmp_path / "runs" / "t"
     assert len(results["GM-HiddenBin-v1/2"]["episodes"]) == 1
+    record = results["GM-HiddenBin-v1/2"]["episodes"][0]
+    assert 0 <= record["subtasks_done"] <= 2 and record["policy_subtask"] >= 0  # the policy's own tau comes back
     for name in ("report.md", "metrics.csv", "checkpoint.pt", "eval.json", "learning_curves.png", "success.png"):
         assert (run / name).exists(), name
     assert "GM-HiddenBin-v1" in (run / "report.md").read_text()
