@@ -166,6 +166,14 @@ class TargetPointer(TensorDictModuleBase):
     33% -> 53% at 2 sub-tasks with the memory on, unchanged (50%) with it off.
     ``goal_looks=True`` (``PolicyConfig.pointer_goal_looks``) adds the same appearance features to
     the goal keys, which otherwise see only the UMA token: pick_place names its marker by colour.
+    ``goal_token_dropout=p`` (``PolicyConfig.pointer_goal_token_dropout``, with ``goal_looks``): in
+    training, each sample's goal keys lose their UMA-token term with probability p. Why: the UMA token
+    carries the token's position, and with it the goal pointer memorised the 240 training layouts: it
+    chose the named marker on 98% of training steps and 47% of held-out ones (session 13), although
+    the marker differs from the others by colour. Dropping the token term makes the looks carry
+    every goal they can tell apart; goals that need the token (a bin named by side, the lid over a
+    remembered cube) keep it on the other samples. This is modality dropout (e.g. Neverova et al.
+    2016's ModDrop), applied to one of two key sources.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
@@ -176,9 +184,15 @@ class TargetPointer(TensorDictModuleBase):
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False):
+                 relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
+                 goal_token_dropout: float = 0.0):
         super().__init__()
-        self.hard = hard
+        if goal_token_dropout and not goal_looks:
+            raise ValueError("TargetPointer(goal_token_dropout > 0) drops the goal keys' token term, which leaves them "
+                             "nothing without goal_looks=True (PolicyConfig.pointer_goal_looks)")
+        if not 0.0 <= goal_token_dropout < 1.0:
+            raise ValueError(f"TargetPointer: goal_token_dropout must be in [0, 1), got {goal_token_dropout}")
+        self.hard, self.goal_token_dropout = hard, goal_token_dropout
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
@@ -213,6 +227,9 @@ class TargetPointer(TensorDictModuleBase):
             looks = looks + self.hue(hue_features(colour))
         queries = self.query(cond).view(b, 2, d)
         goal_keys = self.key(tokens)
+        if self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone
+            keep = torch.rand(b, 1, 1, device=tokens.device) >= self.goal_token_dropout
+            goal_keys = goal_keys * keep.to(goal_keys.dtype)
         if self.goal_looks is not None:
             goal_keys = goal_keys + self.goal_looks(appearance)
         goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token

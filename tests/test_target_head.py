@@ -183,3 +183,28 @@ def test_hue_switch_starts_as_the_pointer_without_it():
     hued.load_state_dict(plain.state_dict(), strict=False)
     td, _ = _twin_scenes(4, torch.Generator().manual_seed(0))
     torch.testing.assert_close(hued(td.clone())["policy", "target_attention"], plain(td.clone())["policy", "target_attention"])
+
+
+def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_only():
+    import pytest
+    from tensordict import TensorDict
+
+    with pytest.raises(ValueError, match="goal_looks"):
+        TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_token_dropout=0.5)
+    torch.manual_seed(0)
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"),
+                            goal_looks=True, goal_token_dropout=0.5)
+    b = 400
+    td = TensorDict({
+        ("uma", "q_obs"): torch.randn(b, 3, 16) * 3, ("objects", "centroid"): torch.rand(b, 3, 3),
+        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
+        ("live", "color"): torch.rand(b, 6, 3), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.randn(b, 8),
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+    }, [b])
+    # the looks term starts at zero, so a dropped sample's goal keys are all zero: a uniform goal attention
+    uniform = lambda: (pointer(td.clone())["policy", "target_attention"][:, 1] - 1 / 3).abs().amax(-1) < 1e-6  # noqa: E731
+    share = uniform().float().mean()
+    assert 0.4 < share < 0.6
+    pointer.eval()
+    assert not uniform().any()
