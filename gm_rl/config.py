@@ -120,6 +120,7 @@ class PolicyConfig:
     pointer_relation: bool = False  # the object pointer's keys also see each token's distance to the chosen goal
     pointer_goal_looks: bool = False  # the goal pointer's keys also see the tokens' looks (a marker named by colour)
     pointer_goal_token_dropout: float = 0.0  # with pointer_goal_looks: share of training samples whose goal keys lose the UMA-token term (TargetPointer)
+    pointer_goal_colour: bool = False  # the goal logits also match each token's colour to one predicted from the instruction (TargetPointer)
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)

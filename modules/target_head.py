@@ -28,6 +28,7 @@ from gm_rl.losses import weighted_mean
 from gm_rl.modules.gaussian_tokens import pool_objects
 
 UNIT = 0.1  # metres per unit: one pd_ee_delta_pose position step
+GOAL_COLOUR_SCALE = 20.0  # goal_colour: logits per unit gate per squared rgb distance (palette colours are >= ~0.05 apart)
 CLIP = 5.0  # units: labels beyond 0.5 m are clipped (far targets only need a direction)
 
 
@@ -98,10 +99,12 @@ def hue_features(colour: torch.Tensor) -> torch.Tensor:
     return torch.stack([chroma * angle.cos(), chroma * angle.sin(), chroma, value], -1)
 
 
-def _zero_mlp(width: int, dim: int) -> nn.Sequential:
-    """A 2-layer MLP [..., width] -> [..., dim] whose output layer starts at zero: a term added to a
-    pointer's keys through it leaves a loaded pointer's choices unchanged until it is trained."""
-    mlp = nn.Sequential(nn.Linear(width, dim), nn.ReLU(), nn.Linear(dim, dim))
+def _zero_mlp(width: int, dim: int, hidden: int | None = None) -> nn.Sequential:
+    """A 2-layer MLP [..., width] -> [..., dim] (``hidden`` wide, default ``dim``) whose output layer
+    starts at zero: a term added to a pointer's keys through it leaves a loaded pointer's choices
+    unchanged until it is trained."""
+    hidden = hidden or dim
+    mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, dim))
     nn.init.zeros_(mlp[-1].weight)
     nn.init.zeros_(mlp[-1].bias)
     return mlp
@@ -175,6 +178,13 @@ class TargetPointer(TensorDictModuleBase):
     remembered cube) keep it on the other samples. This is modality dropout (e.g. Neverova et al.
     2016's ModDrop), applied to one of two key sources.
 
+    ``goal_colour=True`` (``PolicyConfig.pointer_goal_colour``): the goal logits also fall with each
+    token's squared rgb distance to a colour predicted from the instruction and tau, times a gate
+    predicted with it (both zero-initialised). Why: the named marker's token is the nearest in colour
+    to that colour name's mean on 97% of held-out pick_place steps, but neither goal_looks nor the
+    label nor token dropout taught the dot-product keys that rule (47% held-out, session 13). A
+    predicted attribute matched by distance has no layout in it to memorise.
+
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
     [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
@@ -185,7 +195,7 @@ class TargetPointer(TensorDictModuleBase):
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
-                 goal_token_dropout: float = 0.0):
+                 goal_token_dropout: float = 0.0, goal_colour: bool = False):
         super().__init__()
         if goal_token_dropout and not goal_looks:
             raise ValueError("TargetPointer(goal_token_dropout > 0) drops the goal keys' token term, which leaves them "
@@ -208,6 +218,8 @@ class TargetPointer(TensorDictModuleBase):
         self.relation = _zero_mlp(9, dim) if relation else None
         self.goal_looks = _zero_mlp(5, dim) if goal_looks else None
         self.hue = _zero_mlp(4, dim) if hue else None
+        # goal_colour: the colour the goal should have (rgb) and how much it counts (a gate), from the text
+        self.goal_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_colour else None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -233,6 +245,10 @@ class TargetPointer(TensorDictModuleBase):
         if self.goal_looks is not None:
             goal_keys = goal_keys + self.goal_looks(appearance)
         goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
+        if self.goal_colour is not None:
+            want = self.goal_colour(cond)  # [B,4]: rgb, gate (both start at zero: no effect)
+            miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
+            goal_logits = goal_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
         if self.relation is not None:
             looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))

@@ -208,3 +208,44 @@ def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_
     assert 0.4 < share < 0.6
     pointer.eval()
     assert not uniform().any()
+
+
+def _colour_scenes(b: int, generator: torch.Generator):
+    """b scenes of 3 tokens with 3 of 4 palette colours at random places (2 live Gaussians each) and a
+    text embedding naming one of the scene's colours: the goal is the token of that colour."""
+    from tensordict import TensorDict
+
+    palette = torch.tensor([[0.85, 0.3, 0.3], [0.3, 0.75, 0.4], [0.3, 0.5, 0.85], [0.9, 0.65, 0.25]])
+    picks = torch.stack([torch.randperm(4, generator=generator)[:3] for _ in range(b)])  # [b,3]
+    goal = torch.randint(3, (b,), generator=generator)
+    named = picks.gather(1, goal[:, None]).squeeze(1)
+    text = torch.nn.functional.one_hot(named, 8).float() + 0.05 * torch.randn(b, 8, generator=generator)
+    td = TensorDict({
+        ("uma", "q_obs"): torch.randn(b, 3, 16, generator=generator), ("objects", "centroid"): torch.rand(b, 3, 3, generator=generator),
+        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
+        ("live", "color"): palette[picks].repeat_interleave(2, dim=1), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): text,
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+    }, [b])
+    return td, goal
+
+
+def test_goal_colour_learns_the_named_colour_on_new_layouts_and_starts_without_effect():
+    torch.manual_seed(0)
+    plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
+    torch.manual_seed(0)
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), goal_colour=True)
+    pointer.load_state_dict(plain.state_dict(), strict=False)
+    test, goal = _colour_scenes(300, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(pointer(test.clone())["policy", "target_attention"], plain(test.clone())["policy", "target_attention"])
+    opt = torch.optim.Adam(pointer.goal_colour.parameters(), lr=1e-2)  # only the colour match learns
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(150):
+        td, label = _colour_scenes(64, gen)
+        att = pointer(td)["policy", "target_attention"][:, 1]
+        loss = -(att.gather(1, label[:, None]) + 1e-6).log().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
+    assert (chosen == goal).float().mean() > 0.9
