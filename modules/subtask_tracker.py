@@ -7,11 +7,18 @@ counts once, on its rising edge (the head may fire on several consecutive frames
 The state lives in the env's tensordict like the memory (``memory_primer`` registers it, zero at reset).
 
 Reads ``("policy","subtask")`` int64 [B,1], ``("policy","completed")`` bool [B,1] and
-``("policy","completion_logit")`` [B,1]; writes ``("next","policy","subtask")`` and
+``("policy","completion_logit")`` [B,1], and ``("task","num_subtasks")`` int64 [B,1] where the
+tensordict has it (every GM env does); writes ``("next","policy","subtask")`` and
 ``("next","policy","completed")``.
+
+tau never passes the last sub-task (``num_subtasks - 1``), as the env's own index does not: the
+instruction list's length is known to the policy, and past its end tau would index a sub-task no
+training step has shown (a head that fired again during the last sub-task sent tau to 5-8 at 2
+sub-tasks, docs/RESULTS.md, session 13).
 """
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -25,6 +32,10 @@ class SubtaskTracker(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         fired = tensordict.get(("policy", "completion_logit")) > 0
         rising = fired & ~tensordict.get(COMPLETED).bool()
-        tensordict.set(("next", *SUBTASK), tensordict.get(SUBTASK) + rising.long())
+        tau = tensordict.get(SUBTASK) + rising.long()
+        count = tensordict.get(("task", "num_subtasks"), None)
+        if count is not None:
+            tau = torch.minimum(tau, count.reshape(tau.shape).to(tau.dtype) - 1)
+        tensordict.set(("next", *SUBTASK), tau)
         tensordict.set(("next", *COMPLETED), fired)
         return tensordict

@@ -406,6 +406,15 @@ def test_subtask_tracker_counts_rising_edges():
         tau, prev = td["next", "policy", "subtask"], td["next", "policy", "completed"]
         taus.append(tau.item())
     assert taus == [0, 1, 1, 1, 2]
+    # with the task's sub-task count in the tensordict tau stops at the last sub-task
+    tau, prev, taus = torch.zeros(1, 1, dtype=torch.int64), torch.zeros(1, 1, dtype=torch.bool), []
+    for logit in [2.0, -1.0, 2.0, -1.0, 2.0]:
+        td = TensorDict({"policy": {"subtask": tau, "completed": prev, "completion_logit": torch.tensor([[logit]])},
+                         "task": {"num_subtasks": torch.tensor([[2]])}}, [1])
+        td = tracker(td)
+        tau, prev = td["next", "policy", "subtask"], td["next", "policy", "completed"]
+        taus.append(tau.item())
+    assert taus == [1, 1, 1, 1, 1]
 
 
 def test_a_stored_config_that_predates_a_field_gets_its_legacy_value():
