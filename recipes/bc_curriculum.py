@@ -54,6 +54,7 @@ class Args:
     tcp_jitter: float = 0.0  # metres: phase-1 steps get their TCP moved by N(0, s^2) and the expert's label there (gm_rl.data.tcp_jitter)
     tcp_jitter_share: float = 0.5  # the share of each phase-1 batch that --tcp-jitter moves
     init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
+    lr_mult: str = ""  # "NAME=MULT,...": parameters whose name contains NAME train at MULT x the lr (e.g. a new head: goal_colour=30)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
     pretrain_batch: int = 64  # single steps per phase-1 batch
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the phase-2 iterations
@@ -141,6 +142,35 @@ def init_distributed(device: str):
     return dist.get_rank(), world, device
 
 
+
+def param_groups(policy, lr_mult: str) -> list:
+    """The optimiser's parameter groups: one per ``--lr-mult`` entry ("NAME=MULT"), holding the
+    trainable parameters whose name contains NAME (the first entry that matches wins), plus the rest
+    at 1x; each group carries its ``lr_mult``. Why: a sub-module added to a trained policy (e.g.
+    ``TargetPointer.goal_colour``) starts at zero, and at the fine-tune's lr it barely moved in 800
+    steps (docs/RESULTS.md, session 13); a higher lr for new heads is the usual fine-tuning practice."""
+    rules = []
+    for item in [x for x in lr_mult.split(",") if x]:
+        name, _, mult = item.partition("=")
+        try:
+            rules.append((name, float(mult)))
+        except ValueError:
+            raise ValueError(f"--lr-mult entries are NAME=MULT with a number MULT, got {item!r}") from None
+    groups = {mult: [] for _, mult in rules}
+    groups.setdefault(1.0, [])
+    matched = {name: 0 for name, _ in rules}
+    for pname, param in policy.named_parameters():
+        if not param.requires_grad:
+            continue
+        rule = next(((n, m) for n, m in rules if n in pname), None)
+        if rule:
+            matched[rule[0]] += 1
+        groups[rule[1] if rule else 1.0].append(param)
+    missing = [n for n, c in matched.items() if c == 0]
+    if missing:
+        raise ValueError(f"--lr-mult: no trainable parameter name contains {missing}")
+    return [dict(params=ps, lr_mult=m) for m, ps in groups.items() if ps]
+
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -207,7 +237,7 @@ def main(argv=None):
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     policy.to(device)
     params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
+    optimizer = torch.optim.AdamW(param_groups(policy, args.lr_mult), lr=args.lr, weight_decay=args.weight_decay)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt)
     print(f"policy: {sum(p.numel() for p in params):,} trainable parameters; {len(episodes)} episodes, "
           f"{sum(e.shape[0] for e in episodes)} steps")
@@ -238,7 +268,7 @@ def main(argv=None):
         torch.manual_seed(iter_seed)
         lr = learning_rate(args.lr, it, total, args.lr_schedule)
         for group in optimizer.param_groups:
-            group["lr"] = lr
+            group["lr"] = lr * group.get("lr_mult", 1.0)  # (a run saved before --lr-mult has one group, no lr_mult)
         policy.train()
         if it < args.pretrain_iterations:  # phase 1: shuffled single steps, empty memory
             stage = 0

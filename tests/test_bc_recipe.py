@@ -91,3 +91,19 @@ def test_dagger_round_on_a_tiny_run(tmp_path):
     assert meta["length"] == 4  # 2 steps per sub-task x 2 sub-tasks: a lost learner is cut off
     rows = (tmp_path / "runs" / "d_r0" / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 2  # header + the one iteration
+
+
+def test_lr_mult_puts_matching_parameters_in_their_own_group():
+    from torch import nn
+
+    recipe = load_recipe()
+    net = nn.Sequential(nn.Linear(2, 2), nn.Linear(2, 1))
+    net[0].bias.requires_grad_(False)
+    groups = recipe.param_groups(net, "1.weight=30")
+    assert [(g["lr_mult"], len(g["params"])) for g in groups] == [(30.0, 1), (1.0, 2)]
+    assert groups[0]["params"][0] is net[1].weight
+    assert [len(g["params"]) for g in recipe.param_groups(net, "")] == [3]  # frozen parameters left out
+    with pytest.raises(ValueError, match="goal_colour"):
+        recipe.param_groups(net, "goal_colour=30")
+    with pytest.raises(ValueError, match="NAME=MULT"):
+        recipe.param_groups(net, "1.weight")
