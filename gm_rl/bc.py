@@ -449,8 +449,12 @@ def stale_subtask_steps(batch: TensorDictBase, share: float, window: int) -> Ten
 
 
 def fit_normalizers(policy, episodes: list) -> None:
-    """Set the policy's input statistics from cached training episodes (proprio standardisation)."""
+    """Set the policy's input statistics from cached training episodes (proprio standardisation, and
+    the instruction embedding's for ``TargetPointer``'s goal colour, where it has one)."""
     find_module(policy, ProprioEncoder).set_statistics(torch.cat([e.get(("obs", "proprio")) for e in episodes]))
+    for module in policy.module:
+        if isinstance(module, TargetPointer):
+            module.set_text_statistics(torch.cat([e.get(("task", "text_embedding")) for e in episodes]))
 
 
 def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False,

@@ -220,6 +220,9 @@ class TargetPointer(TensorDictModuleBase):
         self.hue = _zero_mlp(4, dim) if hue else None
         # goal_colour: the colour the goal should have (rgb) and how much it counts (a gate), from the text
         self.goal_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_colour else None
+        if goal_colour:  # the instruction embedding standardised over the training set (set_text_statistics)
+            self.register_buffer("text_mean", torch.zeros(text_dim))
+            self.register_buffer("text_std", torch.ones(text_dim))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         from gm_rl.encodings import pe_time
@@ -246,7 +249,8 @@ class TargetPointer(TensorDictModuleBase):
             goal_keys = goal_keys + self.goal_looks(appearance)
         goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
         if self.goal_colour is not None:
-            want = self.goal_colour(cond)  # [B,4]: rgb, gate (both start at zero: no effect)
+            text = (cond[:, :self.text_mean.shape[0]] - self.text_mean) / self.text_std
+            want = self.goal_colour(torch.cat([text, cond[:, self.text_mean.shape[0]:]], -1))  # [B,4]: rgb, gate (start at zero)
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             goal_logits = goal_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
@@ -264,6 +268,17 @@ class TargetPointer(TensorDictModuleBase):
         tensordict.set(("policy", "target_attention"), attention)
         tensordict.set(("policy", "z_target"), self.embed(features).unsqueeze(1))
         return tensordict
+
+    def set_text_statistics(self, embeddings: torch.Tensor, min_std: float = 1e-3) -> None:
+        """Standardise ``goal_colour``'s instruction input with the mean and std of ``embeddings``
+        [..., D_text] (e.g. every training step's). Why: the sentence embeddings of two instructions
+        that differ in one colour word are 0.98 cosine-similar, so the colour lives in small
+        differences that a head at a fine-tune's lr did not pick up; standardised, they are O(1)."""
+        if self.goal_colour is None:
+            return
+        flat = embeddings.reshape(-1, self.text_mean.shape[0]).float()
+        self.text_mean.copy_(flat.mean(0))
+        self.text_std.copy_(flat.std(0).clamp(min=min_std))
 
     @staticmethod
     def _goal_distance(goal_attention: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:

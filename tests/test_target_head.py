@@ -249,3 +249,13 @@ def test_goal_colour_learns_the_named_colour_on_new_layouts_and_starts_without_e
         opt.step()
     chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
     assert (chosen == goal).float().mean() > 0.9
+
+
+def test_goal_colour_standardises_the_instruction_with_the_training_statistics():
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True)
+    emb = torch.randn(50, 8) * 0.01 + 3.0  # near-identical sentence embeddings
+    pointer.set_text_statistics(emb)
+    torch.testing.assert_close(pointer.text_mean, emb.mean(0))
+    standard = (emb - pointer.text_mean) / pointer.text_std
+    torch.testing.assert_close(standard.std(0), torch.ones(8))
+    TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100).set_text_statistics(emb)  # no colour head: nothing to set
