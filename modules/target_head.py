@@ -280,6 +280,13 @@ class TargetPointer(TensorDictModuleBase):
         self.text_mean.copy_(flat.mean(0))
         self.text_std.copy_(flat.std(0).clamp(min=min_std))
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # a goal_colour checkpoint saved before its text statistics existed read the raw embedding
+        if self.goal_colour is not None and prefix + "goal_colour.0.weight" in state_dict:
+            state_dict.setdefault(prefix + "text_mean", torch.zeros_like(self.text_mean))
+            state_dict.setdefault(prefix + "text_std", torch.ones_like(self.text_std))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     @staticmethod
     def _goal_distance(goal_attention: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:
         """Each token's xy distance to the goal the pointer chose: goal_attention [B,N_o], centroid

@@ -259,3 +259,12 @@ def test_goal_colour_standardises_the_instruction_with_the_training_statistics()
     standard = (emb - pointer.text_mean) / pointer.text_std
     torch.testing.assert_close(standard.std(0), torch.ones(8))
     TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100).set_text_statistics(emb)  # no colour head: nothing to set
+
+
+def test_a_goal_colour_checkpoint_without_text_statistics_loads_as_unstandardised():
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True)
+    old = {k: v for k, v in pointer.state_dict().items() if not k.startswith("text_")}
+    fresh = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True)
+    fresh.set_text_statistics(torch.randn(20, 8))
+    fresh.load_state_dict(old)  # strict: the statistics are filled in
+    assert torch.equal(fresh.text_mean, torch.zeros(8)) and torch.equal(fresh.text_std, torch.ones(8))
