@@ -11,7 +11,9 @@ dims, for all steps, the steps with the object grasped, "carry near the goal, ab
 states where session 6's policies stalled (docs/RESULTS.md), and "hover near the object, above it"
 (not grasped, first sub-task, the object within 3 cm in xy and 2-7 cm below the TCP): where session
 10's DAgger policies stalled before the grasp. For a policy with a pointer it also
-prints the pointer's TCP-to-object error per sub-task kind (``privileged/subtask_kind``). A
+prints the pointer's TCP-to-object and TCP-to-goal errors per sub-task kind (``privileged/subtask_kind``),
+and how often each pointer's argmax is its labelled token (``target_slot``, ``goal_slot``): on
+held-out episodes that exposed a goal pointer that had memorised the training layouts (session 13). A
 closed-loop failure in states the policy fits well points at distribution shift; one in states it
 fits badly, at the labels or the model. ``--min-subtasks`` / ``--max-episodes`` pick episodes.
 """
@@ -51,7 +53,8 @@ def main(args):
     indices = indices[:args.max_episodes] if args.max_episodes else indices
     cached = cache_dataset(dataset, policy, indices, relabel=args.relabel)
     trainer = SequenceBC(policy, optimizer=None)
-    rows = {"predicted": [], "label": [], "grasped": [], CARRY: [], HOVER: [], "pointer": [], "goal": [], "kind": []}
+    rows = {"predicted": [], "label": [], "grasped": [], CARRY: [], HOVER: [], "pointer": [], "goal": [], "kind": [],
+            "object_right": [], "goal_right": []}
     with torch.no_grad():
         for i, episode in zip(indices, cached):
             td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
@@ -71,6 +74,10 @@ def main(args):
                 rows["pointer"].append((pred[:, :3] - offset[:, :3]).norm(dim=-1) * 10)
                 rows["goal"].append((pred[:, 3:] - offset[:, 3:]).norm(dim=-1) * 10)
                 rows["kind"].append(raw.get(("privileged", "subtask_kind")).reshape(-1))
+                choice = td.get(("policy", "target_attention")).argmax(-1)  # [T,2] the tokens the pointers chose
+                for which, key in ((0, "target_slot"), (1, "goal_slot")):  # 1 right, 0 wrong, -1 no label
+                    slot = episode.get(key).reshape(-1)
+                    rows[("object_right", "goal_right")[which]].append(torch.where(slot >= 0, (choice[:, which] == slot).long(), -1))
             near = rel[:, :2].norm(dim=-1)
             first = episode.get(("task", "subtask")).reshape(-1) == 0
             carry = grasped & first & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
@@ -99,6 +106,13 @@ def main(args):
                     parts.append(f"steps {err.numel():5d} median {err.median().item():5.1f} over 5 cm "
                                  f"{(err > 5).float().mean().item():.2f}" if err.numel() else "no steps")
                 print(f"  kind {kind}: " + "  |  ".join(parts))
+        print("the pointers' chosen token is the labelled one (target_slot, goal_slot), share of labelled steps per sub-task kind:")
+        for kind in cat["kind"].unique().tolist():
+            shares = []
+            for name in ("object_right", "goal_right"):
+                right = cat[name][(cat["kind"] == kind) & (cat[name] >= 0)]
+                shares.append(f"{name.split('_')[0]} {right.float().mean().item():.2f} of {right.numel()}" if right.numel() else f"{name.split('_')[0]} no labels")
+            print(f"  kind {kind}: " + ", ".join(shares))
 
 
 if __name__ == "__main__":

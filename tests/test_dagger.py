@@ -85,3 +85,4 @@ def test_relabelled_rollout_on_the_real_simulator(tmp_path, capsys):
     label_fit.main(label_fit.parse_args([str(ckpt), str(out)]))
     printed = capsys.readouterr().out
     assert "all                              steps      4" in printed and "mean |error|" in printed
+    assert "the pointers' chosen token is the labelled one" in printed
