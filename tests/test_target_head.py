@@ -175,12 +175,18 @@ def test_hue_features_separate_shaded_yellow_from_orange_and_ignore_brightness()
     torch.testing.assert_close(grey, torch.tensor([0.0, 0.0, 0.0, 0.5]))  # no hue without chroma
 
 
-def test_hue_switch_starts_as_the_pointer_without_it():
+def _plain_and_switched(**switch):
+    """A pointer and one with a zero-initialised switch on, loaded with the first's weights."""
     torch.manual_seed(0)
     plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
     torch.manual_seed(0)
-    hued = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hue=True)
-    hued.load_state_dict(plain.state_dict(), strict=False)
+    switched = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), **switch)
+    switched.load_state_dict(plain.state_dict(), strict=False)
+    return plain, switched
+
+
+def test_hue_switch_starts_as_the_pointer_without_it():
+    plain, hued = _plain_and_switched(hue=True)
     td, _ = _twin_scenes(4, torch.Generator().manual_seed(0))
     torch.testing.assert_close(hued(td.clone())["policy", "target_attention"], plain(td.clone())["policy", "target_attention"])
 
@@ -231,11 +237,7 @@ def _colour_scenes(b: int, generator: torch.Generator):
 
 
 def test_goal_colour_learns_the_named_colour_on_new_layouts_and_starts_without_effect():
-    torch.manual_seed(0)
-    plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"))
-    torch.manual_seed(0)
-    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), goal_colour=True)
-    pointer.load_state_dict(plain.state_dict(), strict=False)
+    plain, pointer = _plain_and_switched(goal_colour=True)
     test, goal = _colour_scenes(300, torch.Generator().manual_seed(1))
     torch.testing.assert_close(pointer(test.clone())["policy", "target_attention"], plain(test.clone())["policy", "target_attention"])
     opt = torch.optim.Adam(pointer.goal_colour.parameters(), lr=1e-2)  # only the colour match learns
