@@ -86,3 +86,18 @@ def test_relabelled_rollout_on_the_real_simulator(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "all                              steps      4" in printed and "mean |error|" in printed
     assert "the pointers' chosen token is the labelled one" in printed
+
+
+def test_dagger_recipe_takes_earlier_rounds_before_the_passthrough_only():
+    import importlib.util
+    import sys
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("dagger_recipe", Path(__file__).resolve().parents[1] / "recipes" / "dagger.py")
+    recipe = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = recipe  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(recipe)
+    args, passthrough = recipe.parse_args(["--extra-data", "a,b", "--", "--lr", "3e-4"])
+    assert args.extra_data == "a,b" and passthrough == ["--lr", "3e-4"]
+    with pytest.raises(ValueError, match="dagger.py's own --extra-data"):
+        recipe.main(["--rounds", "1", "--", "--extra-data", "x"])  # would replace this run's rounds
