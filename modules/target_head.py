@@ -176,14 +176,18 @@ class TargetPointer(TensorDictModuleBase):
     the marker differs from the others by colour. Dropping the token term makes the looks carry
     every goal they can tell apart; goals that need the token (a bin named by side, the lid over a
     remembered cube) keep it on the other samples. This is modality dropout (e.g. Neverova et al.
-    2016's ModDrop), applied to one of two key sources.
+    2016's ModDrop), applied to one of two key sources. Measured (session 13): alone it left the
+    held-out choice at 47%; with ``goal_colour`` it reached 94%. But the offsets of a dropped sample
+    also feed the backbone and the action prior, and those runs lost ``put_in_bin`` closed loop.
 
     ``goal_colour=True`` (``PolicyConfig.pointer_goal_colour``): the goal logits also fall with each
     token's squared rgb distance to a colour predicted from the instruction and tau, times a gate
     predicted with it (both zero-initialised). Why: the named marker's token is the nearest in colour
     to that colour name's mean on 97% of held-out pick_place steps, but neither goal_looks nor the
     label nor token dropout taught the dot-product keys that rule (47% held-out, session 13). A
-    predicted attribute matched by distance has no layout in it to memorise.
+    predicted attribute matched by distance has no layout in it to memorise. Measured (session 13):
+    on the standardised instruction (``set_text_statistics``) and trained with the goal label and
+    token dropout, 94% of held-out pick_place steps on the named marker (46% on the raw embedding).
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
