@@ -142,12 +142,11 @@ def init_distributed(device: str):
     return dist.get_rank(), world, device
 
 
-
 def param_groups(policy, lr_mult: str) -> list:
     """The optimiser's parameter groups: one per ``--lr-mult`` entry ("NAME=MULT"), holding the
     trainable parameters whose name contains NAME (the first entry that matches wins), plus the rest
     at 1x; each group carries its ``lr_mult``. Why: a sub-module added to a trained policy (e.g.
-    ``TargetPointer.goal_colour``) starts at zero, and at the fine-tune's lr it barely moved in 800
+    ``TargetPointer.goal_colour``) starts at zero, and at the fine-tune's lr it barely moved in 500
     steps (docs/RESULTS.md, session 13); a higher lr for new heads is the usual fine-tuning practice."""
     rules = []
     for item in [x for x in lr_mult.split(",") if x]:
@@ -170,6 +169,7 @@ def param_groups(policy, lr_mult: str) -> list:
     if missing:
         raise ValueError(f"--lr-mult: no trainable parameter name contains {missing}")
     return [dict(params=ps, lr_mult=m) for m, ps in groups.items() if ps]
+
 
 def main(argv=None):
     args = parse_args(argv)
