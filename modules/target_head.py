@@ -235,8 +235,9 @@ class TargetPointer(TensorDictModuleBase):
         mask = tensordict.get(("objects", "mask")).bool()
         tcp = tensordict.get(("obs", "proprio"))[..., -7:-4].to(centroid.dtype)
         tau = tensordict.get(self.subtask_key).reshape(-1)
-        cond = torch.cat([tensordict.get(("task", "text_embedding")).to(tokens.dtype),
-                          pe_time(tau, 2 * self.time_bands, self.t_max).to(tokens.dtype)], -1)
+        text = tensordict.get(("task", "text_embedding")).to(tokens.dtype)
+        time = pe_time(tau, 2 * self.time_bands, self.t_max).to(tokens.dtype)
+        cond = torch.cat([text, time], -1)
         b, n, d = tokens.shape
         colour = pool_objects(tensordict.get(("live", "color")), tensordict.get(("live", "group")), n)  # [B,N_o,3]
         count = tensordict.get(("objects", "count")).to(tokens.dtype).reshape(b, n, 1)
@@ -253,8 +254,7 @@ class TargetPointer(TensorDictModuleBase):
             goal_keys = goal_keys + self.goal_looks(appearance)
         goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
         if self.goal_colour is not None:
-            text = (cond[:, :self.text_mean.shape[0]] - self.text_mean) / self.text_std
-            want = self.goal_colour(torch.cat([text, cond[:, self.text_mean.shape[0]:]], -1))  # [B,4]: rgb, gate (start at zero)
+            want = self.goal_colour(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate (start at zero)
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             goal_logits = goal_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)

@@ -75,9 +75,9 @@ def main(args):
                 rows["goal"].append((pred[:, 3:] - offset[:, 3:]).norm(dim=-1) * 10)
                 rows["kind"].append(raw.get(("privileged", "subtask_kind")).reshape(-1))
                 choice = td.get(("policy", "target_attention")).argmax(-1)  # [T,2] the tokens the pointers chose
-                for which, key in ((0, "target_slot"), (1, "goal_slot")):  # 1 right, 0 wrong, -1 no label
-                    slot = episode.get(key).reshape(-1)
-                    rows[("object_right", "goal_right")[which]].append(torch.where(slot >= 0, (choice[:, which] == slot).long(), -1))
+                for which, key, row in ((0, "target_slot", "object_right"), (1, "goal_slot", "goal_right")):
+                    slot = episode.get(key).reshape(-1)  # 1 right, 0 wrong, -1 no label
+                    rows[row].append(torch.where(slot >= 0, (choice[:, which] == slot).long(), -1))
             near = rel[:, :2].norm(dim=-1)
             first = episode.get(("task", "subtask")).reshape(-1) == 0
             carry = grasped & first & (near > 0.015) & (near < 0.07) & (rel[:, 2] < -0.02)
