@@ -121,6 +121,7 @@ class PolicyConfig:
     pointer_goal_looks: bool = False  # the goal pointer's keys also see the tokens' looks (a marker named by colour)
     pointer_goal_token_dropout: float = 0.0  # with pointer_goal_looks: share of training samples whose goal keys lose the UMA-token term (TargetPointer)
     pointer_goal_colour: bool = False  # the goal logits also match each token's colour to one predicted from the instruction (TargetPointer)
+    completion_cues: bool = False  # beyond the paper: the completion head also reads the pointer's offsets, fingers, instruction, tau (CompletionHead)
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)

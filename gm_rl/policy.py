@@ -12,7 +12,7 @@ Order (each a TensorDictModule reading and writing named keys):
     Backbone                           [Z_mem; Z_2D; Z_L; Z_S] -> ("policy","context")
     [PointerActionPrior]               context + pointer offsets -> ("policy","action_prior")  (action_prior="pointer")
     DiffusionActionHead                context [+ prior] -> ("policy","action_chunk"), "action"
-    CompletionHead                     context -> ("policy","completion_logit")
+    CompletionHead                     context [+ pointer offsets, fingers, text, tau] -> ("policy","completion_logit")
     [TargetHead]                       context -> ("policy","target_offset")  (lambda_target > 0: training auxiliary)
     (or [TargetPointer] before the Backbone: object tokens -> ("policy","target_offset"|"z_target"), target_head="pointer")
     MemoryCommit                       keeps the write every k steps and at completion events
@@ -122,6 +122,9 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         raise ValueError("PolicyConfig.action_prior='pointer' builds on the TargetPointer's offsets: it needs "
                          f"target_head='pointer', lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, "
                          f"{p.lambda_target}, {p.memory_type!r})")
+    if p.completion_cues and not pointer:
+        raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer', "
+                         f"lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, {p.lambda_target}, {p.memory_type!r})")
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
@@ -133,7 +136,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         DiffusionActionHead(d, p.horizon, p.action_dim, p.head_hidden, p.diffusion_steps, p.inference_steps,
                             p.diffusion_prediction, p.noise_samples, prior_key=PRIOR if prior else None,
                             sample_residual=p.residual),
-        CompletionHead(d),
+        CompletionHead(d, p.completion_cues, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau),
     ] + ([TargetHead(d)] if p.lambda_target > 0 and not pointer else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory),
     ] + ([SubtaskTracker()] if p.subtask_source == "predicted" else [])

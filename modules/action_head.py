@@ -22,7 +22,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from gm_rl.encodings import pe_time
 from gm_rl.losses import weighted_mean
+from gm_rl.modules.target_head import _zero_mlp, fourier
 
 
 def timestep_embedding(k: torch.Tensor, dim: int) -> torch.Tensor:
@@ -134,15 +136,49 @@ class DiffusionActionHead(TensorDictModuleBase):
 
 
 class CompletionHead(TensorDictModuleBase):
+    """Sub-task completion from the backbone's context: ``("policy","context")`` [B,d] ->
+    ``("policy","completion_logit")`` [B,1].
+
+    ``cues=True`` (``PolicyConfig.completion_cues``, beyond the paper) adds a zero-initialised MLP over
+    the direct cues of a finished sub-task to the logit: the pointer's offsets (object - TCP, goal -
+    TCP; detached, so L_complete does not move the pointer) as Fourier features, the finger joints, the
+    instruction and tau. It then also reads ``("policy","target_offset")`` [B,6] (0.1 m units),
+    ``("obs","proprio")`` [B,P] (finger joints at ``[..., 7:9]``), ``("task","text_embedding")``
+    [B,D_text] and tau [B,1]. Why: with the context alone the head learned to fire late, then fired
+    during pick_place with put_in_bin's cube still in its bin (session 13: tau ahead of the env at
+    the end in 43 of 44 episodes at 3 sub-tasks); "the named object is at its goal and released" is a
+    function of exactly these inputs. Zero-initialised, a checkpoint without them starts unchanged.
+    """
+
     in_keys = [("policy", "context")]
     out_keys = [("policy", "completion_logit")]
 
-    def __init__(self, dim: int):
+    def __init__(self, dim: int, cues: bool = False, text_dim: int = 0, time_bands: int = 0, t_max: int = 1,
+                 subtask_key=("policy", "subtask")):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1))
+        self.cues = _zero_mlp(6 * 9 + 2 + text_dim + 2 * time_bands, 1, hidden=dim) if cues else None
+        if cues:
+            if text_dim <= 0 or time_bands <= 0:
+                raise ValueError(f"CompletionHead(cues=True) needs text_dim and time_bands > 0, got {text_dim}, {time_bands}")
+            self.in_keys = self.in_keys + [("policy", "target_offset"), ("obs", "proprio"), ("task", "text_embedding"),
+                                           subtask_key]
+        self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(("policy", "completion_logit"), self.net(tensordict.get(("policy", "context"))))
+        context = tensordict.get(("policy", "context"))
+        logit = self.net(context)
+        if self.cues is not None:
+            offset = tensordict.get(("policy", "target_offset"), None)
+            if offset is None:
+                raise KeyError("CompletionHead(cues=True) reads ('policy','target_offset') [B,6]: it needs the "
+                               "TargetPointer before it (PolicyConfig.target_head='pointer')")
+            fingers = tensordict.get(("obs", "proprio"))[..., 7:9].to(context.dtype) * 20  # metres -> ~[0, 1]
+            text = tensordict.get(("task", "text_embedding")).to(context.dtype)
+            tau = tensordict.get(self.subtask_key).reshape(-1)
+            time = pe_time(tau, 2 * self.time_bands, self.t_max).to(context.dtype)
+            logit = logit + self.cues(torch.cat([fourier(offset.detach()), fingers, text, time], -1))
+        tensordict.set(("policy", "completion_logit"), logit)
         return tensordict
 
     @staticmethod

@@ -110,6 +110,61 @@ def test_completion_loss_weights_rare_events():
     assert CompletionHead.loss(logit, target, pos_weight=10.0) > CompletionHead.loss(logit, target, pos_weight=1.0)
 
 
+def _completion_batch(b: int, generator: torch.Generator) -> tuple[TensorDict, torch.Tensor]:
+    """Steps whose completion is "the object is within 3 cm of its goal and the fingers are open",
+    with a context of pure noise: only the direct cues tell."""
+    obj = torch.rand(b, 3, generator=generator) * 4 - 2  # 0.1 m units
+    near = torch.rand(b, generator=generator) < 0.5
+    goal = torch.where(near[:, None], obj + torch.randn(b, 3, generator=generator) * 0.1, torch.rand(b, 3, generator=generator) * 4 - 2)
+    open_ = torch.rand(b, generator=generator) < 0.5
+    proprio = torch.zeros(b, 25)
+    proprio[:, 7:9] = torch.where(open_, 0.04, 0.01)[:, None]
+    done = (near & open_).float()[:, None]
+    td = TensorDict({("policy", "context"): torch.randn(b, 16, generator=generator),
+                     ("policy", "target_offset"): torch.cat([obj, goal], -1), ("obs", "proprio"): proprio,
+                     ("task", "text_embedding"): torch.randn(b, 8, generator=generator),
+                     ("policy", "subtask"): torch.zeros(b, 1, dtype=torch.int64)}, [b])
+    return td, done
+
+
+def test_completion_cues_start_at_zero_and_learn_what_the_context_lacks():
+    torch.manual_seed(0)
+    plain = CompletionHead(16)
+    torch.manual_seed(0)
+    head = CompletionHead(16, cues=True, text_dim=8, time_bands=4, t_max=100)
+    head.load_state_dict(plain.state_dict(), strict=False)
+    test, done = _completion_batch(400, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(head(test.clone())["policy", "completion_logit"], plain(test.clone())["policy", "completion_logit"])
+    opt = torch.optim.Adam(head.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(300):
+        td, label = _completion_batch(128, gen)
+        opt.zero_grad()
+        CompletionHead.loss(head(td)["policy", "completion_logit"], label, pos_weight=1.0).backward()
+        opt.step()
+    correct = ((head(test.clone())["policy", "completion_logit"] > 0).float() == done).float().mean()
+    assert correct > 0.9
+    with pytest.raises(KeyError, match="target_offset"):
+        head(test.exclude(("policy", "target_offset")))
+
+
+def test_completion_cues_need_the_pointer(cfg):
+    with pytest.raises(ValueError, match="completion_cues"):
+        make_policy(cfg.replace(**{"policy.completion_cues": True, "policy.target_head": "mlp"}))
+    cfg = cfg.replace(**{"policy.completion_cues": True})
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    head = find_module(policy, CompletionHead)
+    assert ("policy", "target_offset") in head.in_keys
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3))
+    before = head.cues[-1].weight.detach().clone()
+    trainer.single_step(sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0)))
+    assert not torch.equal(head.cues[-1].weight, before)  # L_complete reaches the cues in a BC step
+
+
 def test_memory_commit_every_k_and_at_events_and_off(cfg):
     assert write_due(torch.tensor([0, 1, 2, 3]), torch.tensor([False, True, False, False]), 2).tolist() == [True, True, True, False]
     spec = cfg.memory.spec()
