@@ -237,10 +237,12 @@ class SequenceBC:
             zero = torch.zeros((), device=self.device)
             return zero, zero
         if isinstance(self.target, TargetPointer):
-            goal = td.get("goal_slot", None) if self.cfg.policy.pointer_goal_label else None
+            p = self.cfg.policy
+            goal = td.get("goal_slot", None) if p.pointer_goal_label else None
+            looks = td.get(("policy", "goal_attention_looks"), None) if p.pointer_goal_dropout_aux else None
             return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
                                 td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
-                                goal=goal)
+                                goal=goal, goal_looks=looks, looks_weight=p.pointer_goal_token_dropout)
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _prior_parts(self, td: TensorDictBase, prior, mask: torch.Tensor):

@@ -122,6 +122,9 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         raise ValueError("PolicyConfig.action_prior='pointer' builds on the TargetPointer's offsets: it needs "
                          f"target_head='pointer', lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, "
                          f"{p.lambda_target}, {p.memory_type!r})")
+    if p.pointer_goal_dropout_aux and not p.pointer_goal_label:
+        raise ValueError("PolicyConfig.pointer_goal_dropout_aux=True trains the looks-only goal on the goal labels: "
+                         "set pointer_goal_label=True too")
     if p.completion_cues and not pointer:
         raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer', "
                          f"lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, {p.lambda_target}, {p.memory_type!r})")
@@ -129,7 +132,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
                         relation=p.pointer_relation, goal_looks=p.pointer_goal_looks, hard=p.pointer_hard, hue=p.pointer_hue,
-                        goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour)] if pointer else []) + [
+                        goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour,
+                        goal_dropout_aux=p.pointer_goal_dropout_aux)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

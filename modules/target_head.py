@@ -129,17 +129,25 @@ class TargetHead(TensorDictModuleBase):
 
 
 def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,
-                 mask: torch.Tensor, parts: bool = False, goal: torch.Tensor | None = None):
+                 mask: torch.Tensor, parts: bool = False, goal: torch.Tensor | None = None,
+                 goal_looks: torch.Tensor | None = None, looks_weight: float = 1.0):
     """``TargetHead.loss`` plus the cross-entropy of the object pointer's choice: attention [B,2,N_o],
     slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``. ``goal`` [B]
-    (``goal_slot``): the goal pointer's token, its cross-entropy added the same way."""
+    (``goal_slot``): the goal pointer's token, its cross-entropy added the same way. ``goal_looks``
+    [B,N_o] (``("policy","goal_attention_looks")``): the looks-only goal attention, whose cross-entropy
+    against ``goal`` is added times ``looks_weight``."""
     num, den = TargetHead.loss(pred, label, mask, parts=True)
-    for which, labels in ((0, slot), (1, goal)):
+    choices = [(attention[:, 0], slot, 1.0), (attention[:, 1], goal, 1.0)]
+    if goal_looks is not None:
+        if goal is None:
+            raise ValueError("pointer_loss(goal_looks=...) needs the goal labels (goal=, 'goal_slot')")
+        choices.append((goal_looks, goal, looks_weight))
+    for probs, labels, weight in choices:
         if labels is not None:
             labels = labels.reshape(-1)
             has = (labels >= 0) & mask.reshape(-1)
-            chosen = attention[:, which].gather(1, labels.clamp(min=0).unsqueeze(1)).squeeze(1)
-            num = num + (-(chosen + 1e-6).log() * has).sum()
+            chosen = probs.gather(1, labels.clamp(min=0).unsqueeze(1)).squeeze(1)
+            num = num + weight * (-(chosen + 1e-6).log() * has).sum()
     return (num, den) if parts else num / den.clamp(min=1)
 
 
@@ -179,6 +187,10 @@ class TargetPointer(TensorDictModuleBase):
     2016's ModDrop), applied to one of two key sources. Measured (session 13): alone it left the
     held-out choice at 47%; with ``goal_colour`` it reached 94%. But the offsets of a dropped sample
     also feed the backbone and the action prior, and those runs lost ``put_in_bin`` closed loop.
+    ``goal_dropout_aux=True`` (``PolicyConfig.pointer_goal_dropout_aux``, with ``goal_token_dropout=p``)
+    drops nothing that acts: in training the looks-only goal attention is written to
+    ``("policy","goal_attention_looks")`` [B,N_o] for a cross-entropy weighted p (``pointer_loss``), and
+    the offsets, the backbone and the action prior see the full choice on every sample.
 
     ``goal_colour=True`` (``PolicyConfig.pointer_goal_colour``): the goal logits also fall with each
     token's squared rgb distance to a colour predicted from the instruction and tau, times a gate
@@ -199,14 +211,19 @@ class TargetPointer(TensorDictModuleBase):
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
-                 goal_token_dropout: float = 0.0, goal_colour: bool = False):
+                 goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False):
         super().__init__()
         if goal_token_dropout and not goal_looks:
             raise ValueError("TargetPointer(goal_token_dropout > 0) drops the goal keys' token term, which leaves them "
                              "nothing without goal_looks=True (PolicyConfig.pointer_goal_looks)")
         if not 0.0 <= goal_token_dropout < 1.0:
             raise ValueError(f"TargetPointer: goal_token_dropout must be in [0, 1), got {goal_token_dropout}")
-        self.hard, self.goal_token_dropout = hard, goal_token_dropout
+        if goal_dropout_aux and not goal_token_dropout:
+            raise ValueError("TargetPointer(goal_dropout_aux=True) weighs its auxiliary loss by goal_token_dropout, "
+                             "which is 0 (PolicyConfig.pointer_goal_token_dropout)")
+        self.hard, self.goal_token_dropout, self.goal_dropout_aux = hard, goal_token_dropout, goal_dropout_aux
+        if goal_dropout_aux:  # (written in training only)
+            self.out_keys = list(self.out_keys) + [("policy", "goal_attention_looks")]
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
@@ -246,18 +263,22 @@ class TargetPointer(TensorDictModuleBase):
         if self.hue is not None:
             looks = looks + self.hue(hue_features(colour))
         queries = self.query(cond).view(b, 2, d)
-        goal_keys = self.key(tokens)
-        if self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone
-            keep = torch.rand(b, 1, 1, device=tokens.device) >= self.goal_token_dropout
-            goal_keys = goal_keys * keep.to(goal_keys.dtype)
+        token_keys = self.key(tokens)
+        looks_logits = torch.zeros(b, n, dtype=tokens.dtype, device=tokens.device)  # [B,N_o]: the goal by its looks
         if self.goal_looks is not None:
-            goal_keys = goal_keys + self.goal_looks(appearance)
-        goal_logits = (queries[:, 1:] * goal_keys).sum(-1) / d ** 0.5  # [B,N_o]: goal by the full token
+            looks_logits = (queries[:, 1:] * self.goal_looks(appearance)).sum(-1) / d ** 0.5
         if self.goal_colour is not None:
             want = self.goal_colour(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate (start at zero)
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
-            goal_logits = goal_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
-        goal_attention = goal_logits.masked_fill(~mask, -1e9).softmax(-1)
+            looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
+        token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5
+        if self.training and self.goal_token_dropout > 0 and self.goal_dropout_aux:
+            # the looks-only goal, for an auxiliary cross-entropy only: what acts stays the full choice
+            tensordict.set(("policy", "goal_attention_looks"), looks_logits.masked_fill(~mask, -1e9).softmax(-1))
+        elif self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone
+            keep = torch.rand(b, 1, device=tokens.device) >= self.goal_token_dropout
+            token_logits = token_logits * keep.to(token_logits.dtype)
+        goal_attention = (token_logits + looks_logits).masked_fill(~mask, -1e9).softmax(-1)
         if self.relation is not None:
             looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))
         object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5

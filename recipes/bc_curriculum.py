@@ -55,6 +55,7 @@ class Args:
     tcp_jitter_share: float = 0.5  # the share of each phase-1 batch that --tcp-jitter moves
     init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
     lr_mult: str = ""  # "NAME=MULT,...": parameters whose name contains NAME train at MULT x the lr (e.g. a new head: goal_colour=30)
+    train_only: str = ""  # "NAME,...": only parameters whose name contains a NAME train, the rest frozen ("": all)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
     pretrain_batch: int = 64  # single steps per phase-1 batch
     curriculum: str = "2:0.4,3:0.3,10:0.3"  # stage = max sub-tasks : share of the phase-2 iterations
@@ -171,6 +172,23 @@ def param_groups(policy, lr_mult: str) -> list:
     return [dict(params=ps, lr_mult=m) for m, ps in groups.items() if ps]
 
 
+def freeze_except(policy, names: str) -> int:
+    """Freeze every trainable parameter whose name contains none of the comma-separated ``names``;
+    returns how many stay trainable ("" freezes nothing). Why: heads added to a trained policy (a
+    colour match, completion cues) can be fitted without moving the weights the actions were tuned
+    with (session 14: fine-tuning everything alongside new pointer heads lost put_in_bin)."""
+    keep = [n for n in names.split(",") if n]
+    if not keep:
+        return sum(1 for p in policy.parameters() if p.requires_grad)
+    trainable = {n: p for n, p in policy.named_parameters() if p.requires_grad}
+    missing = [k for k in keep if not any(k in n for n in trainable)]
+    if missing:
+        raise ValueError(f"--train-only: no trainable parameter name contains {missing}")
+    for n, p in trainable.items():
+        p.requires_grad_(any(k in n for k in keep))
+    return sum(1 for n in trainable if any(k in n for k in keep))
+
+
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -236,6 +254,7 @@ def main(argv=None):
     jitter_expert = expert_for(datasets[env_ids[0]]) if args.tcp_jitter > 0 else None
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)
     policy.to(device)
+    freeze_except(policy, args.train_only)
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(param_groups(policy, args.lr_mult), lr=args.lr, weight_decay=args.weight_decay)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt)

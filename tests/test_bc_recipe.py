@@ -107,3 +107,15 @@ def test_lr_mult_puts_matching_parameters_in_their_own_group():
         recipe.param_groups(net, "goal_colour=30")
     with pytest.raises(ValueError, match="NAME=MULT"):
         recipe.param_groups(net, "1.weight")
+
+
+def test_train_only_freezes_every_other_parameter():
+    from torch import nn
+
+    recipe = load_recipe()
+    net = nn.Sequential(nn.Linear(2, 2), nn.Linear(2, 1))
+    assert recipe.freeze_except(net, "") == 4 and all(p.requires_grad for p in net.parameters())
+    assert recipe.freeze_except(net, "1.") == 2
+    assert [p.requires_grad for p in net.parameters()] == [False, False, True, True]
+    with pytest.raises(ValueError, match="cues"):
+        recipe.freeze_except(net, "1.,cues")

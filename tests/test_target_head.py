@@ -216,6 +216,40 @@ def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_
     assert not uniform().any()
 
 
+def test_goal_dropout_aux_feeds_the_looks_only_goal_to_a_loss_and_drops_nothing_that_acts():
+    import pytest
+    from tensordict import TensorDict
+
+    with pytest.raises(ValueError, match="goal_token_dropout"):
+        TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_looks=True, goal_dropout_aux=True)
+    torch.manual_seed(0)
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"),
+                            goal_looks=True, goal_token_dropout=0.5, goal_dropout_aux=True)
+    b = 200
+    td = TensorDict({
+        ("uma", "q_obs"): torch.randn(b, 3, 16) * 3, ("objects", "centroid"): torch.rand(b, 3, 3),
+        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
+        ("live", "color"): torch.rand(b, 6, 3), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.randn(b, 8),
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+    }, [b])
+    out = pointer(td.clone())
+    # the looks start at zero: the looks-only goal is uniform, the acting goal never is
+    torch.testing.assert_close(out["policy", "goal_attention_looks"], torch.full((b, 3), 1 / 3))
+    assert ((out["policy", "target_attention"][:, 1] - 1 / 3).abs().amax(-1) > 1e-6).all()
+    pointer.eval()
+    assert ("policy", "goal_attention_looks") not in pointer(td.clone()).keys(True)
+    # its cross-entropy joins the pointer loss times the weight
+    pred, label, mask = torch.zeros(b, 6), torch.zeros(b, 6), torch.ones(b, dtype=torch.bool)
+    goal = torch.zeros(b, dtype=torch.int64)
+    args = (pred, label, out["policy", "target_attention"], None, mask)
+    base = pointer_loss(*args, goal=goal)
+    with_looks = pointer_loss(*args, goal=goal, goal_looks=out["policy", "goal_attention_looks"], looks_weight=0.5)
+    torch.testing.assert_close(with_looks - base, torch.tensor(0.5 * torch.log(torch.tensor(3.0)).item()), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match="goal labels"):
+        pointer_loss(*args, goal_looks=out["policy", "goal_attention_looks"])
+
+
 def _colour_scenes(b: int, generator: torch.Generator):
     """b scenes of 3 tokens with 3 of 4 palette colours at random places (2 live Gaussians each) and a
     text embedding naming one of the scene's colours: the goal is the token of that colour."""
