@@ -39,9 +39,11 @@ from gm_rl.modules.backbone import Backbone
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
 from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
+from gm_rl.modules.gaussian_tokens import pool_objects
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
-from gm_rl.modules.target_head import TargetHead, TargetPointer, goal_slot, pointer_loss, target_offsets, target_slot
+from gm_rl.modules.target_head import (TargetHead, TargetPointer, goal_slot, looks_apart, pointer_loss, target_offsets,
+                                      target_slot)
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -239,10 +241,16 @@ class SequenceBC:
         if isinstance(self.target, TargetPointer):
             p = self.cfg.policy
             goal = td.get("goal_slot", None) if p.pointer_goal_label else None
-            looks = td.get(("policy", "goal_attention_looks"), None) if p.pointer_goal_dropout_aux else None
+            looks = looks_goal = None
+            if p.pointer_goal_dropout_aux:
+                looks = td.get(("policy", "goal_attention_looks"))
+                centroid, tokens = td.get(("objects", "centroid")), looks.shape[-1]
+                colour = pool_objects(td.get(("live", "color")).to(centroid.dtype), td.get(("live", "group")), tokens)
+                apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal.reshape(-1))
+                looks_goal = torch.where(apart, goal.reshape(-1), torch.full_like(goal.reshape(-1), -1))
             return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
                                 td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
-                                goal=goal, goal_looks=looks, looks_weight=p.pointer_goal_token_dropout)
+                                goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout)
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _prior_parts(self, td: TensorDictBase, prior, mask: torch.Tensor):

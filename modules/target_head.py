@@ -84,6 +84,26 @@ def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor
     return torch.where(best.values <= radius, best.indices, torch.full_like(best.indices, -1))
 
 
+def looks_apart(colour: torch.Tensor, centroid: torch.Tensor, mask: torch.Tensor, slot: torch.Tensor,
+                margin: float = 0.2) -> torch.Tensor:
+    """Whether the looks alone can tell the labelled token from every other valid one: colour
+    [B,N,3] rgb in [0, 1] (pooled per token), centroid [B,N,3] metres, mask [B,N], slot [B] (-1: no
+    label) -> [B] bool, True where its (rgb, 10 x height) lies more than ``margin`` from every other
+    token's. Why: the looks-only goal's cross-entropy (``PolicyConfig.pointer_goal_dropout_aux``) is
+    noise where the goal is one of several alike tokens (two grey bins named by side, identical lids
+    over a remembered cube); there it taught the colour match to override the token term
+    (session 14: the touch goal right on 0% of held-out steps). On held-out GM-HiddenBin-v1 steps the
+    default margin keeps every pick_place goal (a marker), 1% of put_in_bin's (a bin) and 21% of
+    touch's (session 14)."""
+    looks = torch.cat([colour, centroid[..., 2:] * 10], -1)  # [B,N,4]
+    has = slot >= 0
+    own = looks.gather(1, slot.clamp(min=0).view(-1, 1, 1).expand(-1, 1, looks.shape[-1]))  # [B,1,4]
+    dist = (looks - own).norm(dim=-1)
+    other = mask.bool() & ~torch.nn.functional.one_hot(slot.clamp(min=0), looks.shape[1]).bool()
+    nearest = dist.masked_fill(~other, float("inf")).amin(-1)
+    return has & (nearest > margin)
+
+
 def hue_features(colour: torch.Tensor) -> torch.Tensor:
     """Colour [..., 3] rgb in [0, 1] -> [..., 4]: chroma * (cos, sin) of the hue, chroma, value.
 
@@ -130,18 +150,20 @@ class TargetHead(TensorDictModuleBase):
 
 def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,
                  mask: torch.Tensor, parts: bool = False, goal: torch.Tensor | None = None,
-                 goal_looks: torch.Tensor | None = None, looks_weight: float = 1.0):
+                 goal_looks: torch.Tensor | None = None, looks_goal: torch.Tensor | None = None,
+                 looks_weight: float = 1.0):
     """``TargetHead.loss`` plus the cross-entropy of the object pointer's choice: attention [B,2,N_o],
     slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``. ``goal`` [B]
     (``goal_slot``): the goal pointer's token, its cross-entropy added the same way. ``goal_looks``
     [B,N_o] (``("policy","goal_attention_looks")``): the looks-only goal attention, whose cross-entropy
-    against ``goal`` is added times ``looks_weight``."""
+    against ``looks_goal`` [B] (default ``goal``; -1: none, e.g. where ``looks_apart`` is False) is
+    added times ``looks_weight``."""
     num, den = TargetHead.loss(pred, label, mask, parts=True)
     choices = [(attention[:, 0], slot, 1.0), (attention[:, 1], goal, 1.0)]
     if goal_looks is not None:
         if goal is None:
             raise ValueError("pointer_loss(goal_looks=...) needs the goal labels (goal=, 'goal_slot')")
-        choices.append((goal_looks, goal, looks_weight))
+        choices.append((goal_looks, goal if looks_goal is None else looks_goal, looks_weight))
     for probs, labels, weight in choices:
         if labels is not None:
             labels = labels.reshape(-1)

@@ -389,12 +389,16 @@ def test_stale_subtask_share_teaches_the_head_to_fire_one_sub_task_late(cfg):
     assert stale_logit() > before + 0.5
 
 
-@pytest.mark.parametrize("head", ["mlp", "pointer"])
-def test_target_head_learns_the_grounding_offsets(cfg, head):
+LOOKS_AUX = {"policy.pointer_goal_looks": True, "policy.pointer_goal_label": True,
+             "policy.pointer_goal_token_dropout": 0.5, "policy.pointer_goal_dropout_aux": True}
+
+
+@pytest.mark.parametrize("head,switches", [("mlp", {}), ("pointer", {}), ("pointer", LOOKS_AUX)])
+def test_target_head_learns_the_grounding_offsets(cfg, head, switches):
     from gm_rl.modules.target_head import target_offsets
 
     torch.manual_seed(0)
-    cfg = cfg.replace(**{"policy.target_head": head})
+    cfg = cfg.replace(**{"policy.target_head": head, **switches})
     policy = make_policy(cfg)
     encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
     episode = synthetic_episode()
@@ -417,6 +421,11 @@ def test_target_head_learns_the_grounding_offsets(cfg, head):
         torch.manual_seed(2)
         after = trainer.single_step(batch)
     assert before["target"] > 0 and after["target"] < before["target"]
+
+
+def test_goal_dropout_aux_needs_the_goal_label(cfg):
+    with pytest.raises(ValueError, match="pointer_goal_label"):
+        make_policy(cfg.replace(**{**LOOKS_AUX, "policy.pointer_goal_label": False}))
 
 
 def test_policy_never_reads_privileged(cfg):

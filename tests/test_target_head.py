@@ -1,7 +1,7 @@
 """The grounding auxiliary's pure parts: labels, the pointer's slot label and its loss."""
 import torch
 
-from gm_rl.modules.target_head import TargetPointer, goal_slot, pointer_loss, target_offsets, target_slot
+from gm_rl.modules.target_head import TargetPointer, goal_slot, looks_apart, pointer_loss, target_offsets, target_slot
 
 
 def test_target_slot_is_the_token_holding_most_of_the_named_object():
@@ -248,6 +248,20 @@ def test_goal_dropout_aux_feeds_the_looks_only_goal_to_a_loss_and_drops_nothing_
     torch.testing.assert_close(with_looks - base, torch.tensor(0.5 * torch.log(torch.tensor(3.0)).item()), atol=1e-4, rtol=0)
     with pytest.raises(ValueError, match="goal labels"):
         pointer_loss(*args, goal_looks=out["policy", "goal_attention_looks"])
+
+
+def test_looks_apart_keeps_a_goal_only_where_no_other_token_looks_like_it():
+    colour = torch.tensor([[[0.9, 0.1, 0.1], [0.5, 0.5, 0.5], [0.5, 0.5, 0.52], [0.1, 0.9, 0.1]]]).repeat(4, 1, 1)
+    centroid = torch.zeros(4, 4, 3)
+    mask = torch.ones(4, 4, dtype=torch.bool)
+    slot = torch.tensor([0, 1, 3, -1])  # a red marker, one of two grey bins, a green token, no label
+    assert looks_apart(colour, centroid, mask, slot).tolist() == [True, False, True, False]
+    mask[:, 2] = False  # its twin out of view: the grey bin is now the only grey token
+    assert looks_apart(colour, centroid, mask, slot).tolist() == [True, True, True, False]
+    centroid[:, 3, 2] = 0.0  # a green cube at table height beside a green marker: height tells them apart
+    colour[:, 0] = torch.tensor([0.1, 0.9, 0.1])
+    centroid[:, 0, 2] = 0.03
+    assert looks_apart(colour, centroid, mask, torch.tensor([3, 3, 3, 3])).all()
 
 
 def _colour_scenes(b: int, generator: torch.Generator):
