@@ -106,7 +106,7 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
                                                out.get(("privileged", "object_pose")),
                                                episode.get(("privileged", "target_pose")).float(), encoder.cfg.max_objects))
             out.set("goal_slot", goal_slot(out.get(("objects", "centroid")), out.get(("objects", "mask")),
-                                           episode.get(("privileged", "goal_pos")).float(), out.get("target_slot")))
+                                           episode.get(("privileged", "goal_pos")).float()))
     chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
     out.set("action_chunk", chunks)
     out.set("chunk_mask", chunk_mask)

@@ -66,24 +66,21 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
 
 
-def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor, exclude: torch.Tensor,
-              radius: float = 0.1) -> torch.Tensor:
+def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor, radius: float = 0.1) -> torch.Tensor:
     """The object token of the sub-task's goal (the goal pointer's classification label,
-    ``PolicyConfig.pointer_goal_label``): the valid token whose centroid is nearest the goal, unless
-    that token is the sub-task's object's own.
+    ``PolicyConfig.pointer_goal_label``): the valid token whose centroid is nearest the goal.
 
-    centroid [T,N,3] metres, world; mask [T,N]; goal_pos [T,3] (privileged); exclude [T] the object's
-    slot (``target_slot``, -1: none) -> [T] int64, -1 where no token lies within ``radius`` metres or
-    where the nearest is the object's. The goal is a point (above a bin, on a marker, on a lid), not a
+    centroid [T,N,3] metres, world; mask [T,N]; goal_pos [T,3] (privileged) -> [T] int64, -1 where no
+    token lies within ``radius`` metres. The goal is a point (above a bin, on a marker, on a lid), not a
     body, so its token is found by distance. On GM-HiddenBin-v1 demonstrations the nearest token is
-    1-6 cm from the goal, the next 8-16 cm (session 13). Where the object's own token is nearest, no
-    other token marks the goal: a cube set down on its marker, or a touch, whose goal lies on the lid
-    it touches. Session 13 labelled the next-nearest token there, which taught the goal pointer a token
-    beside the touch point (session 14: its held-out touch goal error rose from 1.5 to 6.9 cm)."""
+    1-6 cm from the goal, the next 8-16 cm (session 13). The nearest may be the sub-task's object's own
+    token: a touch's goal lies on the lid it touches, and a cube set down on its marker covers the
+    marker's goal point. Session 13 excluded that token and labelled the next-nearest, a token beside
+    the touch point; with that label the held-out touch goal error rose from 1.5 to 6.9 cm, and with no
+    label there the colour match (``pointer_goal_colour``) took the touch goal 40 cm away (session 14)."""
     dist = (centroid - goal_pos.unsqueeze(-2)).norm(dim=-1).masked_fill(~mask.bool(), float("inf"))
     best = dist.min(-1)
-    none = (best.values > radius) | (best.indices == exclude)
-    return torch.where(none, torch.full_like(best.indices, -1), best.indices)
+    return torch.where(best.values <= radius, best.indices, torch.full_like(best.indices, -1))
 
 
 def looks_apart(colour: torch.Tensor, centroid: torch.Tensor, mask: torch.Tensor, slot: torch.Tensor,
