@@ -105,8 +105,11 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
             out.set("target_slot", target_slot(out.get(("live", "group")), out.get(("live", "label", "body_id")),
                                                out.get(("privileged", "object_pose")),
                                                episode.get(("privileged", "target_pose")).float(), encoder.cfg.max_objects))
+            slot = out.get("target_slot")
+            held = episode.get(("privileged", "is_grasped"), torch.zeros_like(slot)).reshape(-1).bool()
             out.set("goal_slot", goal_slot(out.get(("objects", "centroid")), out.get(("objects", "mask")),
-                                           episode.get(("privileged", "goal_pos")).float()))
+                                           episode.get(("privileged", "goal_pos")).float(),
+                                           torch.where(held, slot, torch.full_like(slot, -1))))
     chunks, chunk_mask = action_chunks(episode.get("action").float(), horizon)
     out.set("action_chunk", chunks)
     out.set("chunk_mask", chunk_mask)

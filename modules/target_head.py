@@ -66,20 +66,24 @@ def target_slot(group: torch.Tensor, body_id: torch.Tensor, object_pose: torch.T
     return torch.where(counts.amax(-1) > 0, counts.argmax(-1), torch.full_like(body, -1))
 
 
-def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor, radius: float = 0.1) -> torch.Tensor:
+def goal_slot(centroid: torch.Tensor, mask: torch.Tensor, goal_pos: torch.Tensor, exclude: torch.Tensor,
+              radius: float = 0.1) -> torch.Tensor:
     """The object token of the sub-task's goal (the goal pointer's classification label,
-    ``PolicyConfig.pointer_goal_label``): the valid token whose centroid is nearest the goal.
+    ``PolicyConfig.pointer_goal_label``): the valid token whose centroid is nearest the goal, other
+    than ``exclude``'s.
 
-    centroid [T,N,3] metres, world; mask [T,N]; goal_pos [T,3] (privileged) -> [T] int64, -1 where no
-    token lies within ``radius`` metres. The goal is a point (above a bin, on a marker, on a lid), not a
-    body, so its token is found by distance. On GM-HiddenBin-v1 demonstrations the nearest token is
-    1-6 cm from the goal, the next 8-16 cm (session 13). The nearest may be the sub-task's object's own
-    token: a touch's goal lies on the lid it touches, and a cube set down on its marker covers the
-    marker's goal point. Session 13 excluded that token and labelled the next-nearest, a token beside
-    the touch point; with that label the held-out touch goal error rose from 1.5 to 6.9 cm, and with no
-    label there the colour match (``pointer_goal_colour``) took the touch goal 40 cm away (session 14)."""
+    centroid [T,N,3] metres, world; mask [T,N]; goal_pos [T,3] (privileged); exclude [T] a token that
+    is not the goal (-1: none; ``cache_episode`` passes the object's token while it is grasped: carried
+    over its goal, it is nearest to it) -> [T] int64, -1 where no token lies within ``radius`` metres.
+    The goal is a point (above a bin, on a marker, on a lid), not a body, so its token is found by
+    distance. On GM-HiddenBin-v1 demonstrations the nearest token is 1-6 cm from the goal, the next
+    8-16 cm (session 13). The object's own token counts when it is not held: a touch's goal lies on
+    the lid it touches, and a cube set down on its marker covers the marker's goal point. Session 13
+    excluded it always, which labelled a token beside the touch point: the held-out touch goal error
+    rose from 1.5 to 6.9 cm (session 14)."""
     dist = (centroid - goal_pos.unsqueeze(-2)).norm(dim=-1).masked_fill(~mask.bool(), float("inf"))
-    best = dist.min(-1)
+    own = torch.nn.functional.one_hot(exclude.clamp(min=0), centroid.shape[-2]).bool() & (exclude >= 0).unsqueeze(-1)
+    best = dist.masked_fill(own, float("inf")).min(-1)
     return torch.where(best.values <= radius, best.indices, torch.full_like(best.indices, -1))
 
 

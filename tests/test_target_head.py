@@ -51,13 +51,14 @@ def test_pointer_offsets_follow_the_chosen_token_and_the_loss_rewards_the_right_
                                pointer_loss(pred, label, right, torch.tensor([-1]), mask))
 
 
-def test_goal_slot_is_the_nearest_valid_token_and_none_beyond_the_radius():
+def test_goal_slot_is_the_nearest_valid_token_but_the_excluded_and_none_beyond_the_radius():
     centroid = torch.tensor([[0.0, 0, 0], [0.3, 0, 0.05], [0.31, 0, 0.0], [0.3, 0.0, 0.02]]).expand(4, 4, 3)
-    mask = torch.tensor([[True, True, True, True], [True, True, False, True], [True, True, False, False],
+    mask = torch.tensor([[True, True, True, True], [True, True, False, True], [True, True, True, True],
                          [True, False, False, False]])
     goal = torch.tensor([0.3, 0.0, 0.02]).expand(4, 3)
-    assert goal_slot(centroid, mask, goal).tolist() == [3, 3, 1, -1]  # step 3: only token 0, 30 cm away
-    assert goal_slot(centroid, mask, goal, radius=0.5).tolist()[3] == 0
+    exclude = torch.tensor([-1, -1, 3, -1])  # step 2: token 3 (on the goal point) is the held object
+    assert goal_slot(centroid, mask, goal, exclude).tolist() == [3, 3, 2, -1]  # step 3: only token 0, 30 cm away
+    assert goal_slot(centroid, mask, goal, exclude, radius=0.5).tolist()[3] == 0
 
 
 def test_pointer_loss_goal_label_rewards_the_right_goal_token():
