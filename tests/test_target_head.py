@@ -191,9 +191,21 @@ def test_hue_switch_starts_as_the_pointer_without_it():
     torch.testing.assert_close(hued(td.clone())["policy", "target_attention"], plain(td.clone())["policy", "target_attention"])
 
 
+def _three_token_steps(b: int):
+    """b random steps with three object tokens of two Gaussians each, tau 0."""
+    from tensordict import TensorDict
+
+    return TensorDict({
+        ("uma", "q_obs"): torch.randn(b, 3, 16) * 3, ("objects", "centroid"): torch.rand(b, 3, 3),
+        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
+        ("live", "color"): torch.rand(b, 6, 3), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.randn(b, 8),
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+    }, [b])
+
+
 def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_only():
     import pytest
-    from tensordict import TensorDict
 
     with pytest.raises(ValueError, match="goal_looks"):
         TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_token_dropout=0.5)
@@ -201,13 +213,7 @@ def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_
     pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"),
                             goal_looks=True, goal_token_dropout=0.5)
     b = 400
-    td = TensorDict({
-        ("uma", "q_obs"): torch.randn(b, 3, 16) * 3, ("objects", "centroid"): torch.rand(b, 3, 3),
-        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
-        ("live", "color"): torch.rand(b, 6, 3), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
-        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.randn(b, 8),
-        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
-    }, [b])
+    td = _three_token_steps(b)
     # the looks term starts at zero, so a dropped sample's goal keys are all zero: a uniform goal attention
     uniform = lambda: (pointer(td.clone())["policy", "target_attention"][:, 1] - 1 / 3).abs().amax(-1) < 1e-6  # noqa: E731
     share = uniform().float().mean()
@@ -218,7 +224,6 @@ def test_goal_token_dropout_drops_the_token_term_of_a_share_of_training_samples_
 
 def test_goal_dropout_aux_feeds_the_looks_only_goal_to_a_loss_and_drops_nothing_that_acts():
     import pytest
-    from tensordict import TensorDict
 
     with pytest.raises(ValueError, match="goal_token_dropout"):
         TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_looks=True, goal_dropout_aux=True)
@@ -226,13 +231,7 @@ def test_goal_dropout_aux_feeds_the_looks_only_goal_to_a_loss_and_drops_nothing_
     pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"),
                             goal_looks=True, goal_token_dropout=0.5, goal_dropout_aux=True)
     b = 200
-    td = TensorDict({
-        ("uma", "q_obs"): torch.randn(b, 3, 16) * 3, ("objects", "centroid"): torch.rand(b, 3, 3),
-        ("objects", "mask"): torch.ones(b, 3, dtype=torch.bool), ("objects", "count"): torch.full((b, 3), 2),
-        ("live", "color"): torch.rand(b, 6, 3), ("live", "group"): torch.tensor([0, 0, 1, 1, 2, 2]).repeat(b, 1),
-        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): torch.randn(b, 8),
-        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
-    }, [b])
+    td = _three_token_steps(b)
     out = pointer(td.clone())
     # the looks start at zero: the looks-only goal is uniform, the acting goal never is
     torch.testing.assert_close(out["policy", "goal_attention_looks"], torch.full((b, 3), 1 / 3))
