@@ -244,9 +244,9 @@ class SequenceBC:
         if isinstance(self.target, TargetPointer):
             p = self.cfg.policy
             goal = td.get("goal_slot", None) if p.pointer_goal_label else None
-            looks = looks_goal = None
-            if p.pointer_goal_dropout_aux:
-                looks = td.get(("policy", "goal_attention_looks"))
+            looks_goal = None
+            looks = td.get(("policy", "goal_attention_looks"), None) if p.pointer_goal_dropout_aux else None
+            if looks is not None:  # (training mode only)
                 centroid, tokens = td.get(("objects", "centroid")), looks.shape[-1]
                 colour = pool_objects(td.get(("live", "color")).to(centroid.dtype), td.get(("live", "group")), tokens)
                 apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal.reshape(-1))

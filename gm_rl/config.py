@@ -120,7 +120,7 @@ class PolicyConfig:
     pointer_relation: bool = False  # the object pointer's keys also see each token's distance to the chosen goal
     pointer_goal_looks: bool = False  # the goal pointer's keys also see the tokens' looks (a marker named by colour)
     pointer_goal_token_dropout: float = 0.0  # with pointer_goal_looks: share of training samples whose goal keys lose the UMA-token term (TargetPointer)
-    pointer_goal_dropout_aux: bool = False  # with the dropout: the looks-only goal only feeds an auxiliary CE weighted by it; all samples act on the full goal
+    pointer_goal_dropout_aux: bool = False  # with the dropout and the goal label: the looks-only goal only feeds an auxiliary CE weighted by it (where target_head.looks_apart), all samples act on the full goal
     pointer_goal_colour: bool = False  # the goal logits also match each token's colour to one predicted from the instruction (TargetPointer)
     completion_cues: bool = False  # beyond the paper: the completion head also reads the pointer's offsets, fingers, instruction, tau (CompletionHead)
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is

@@ -95,7 +95,7 @@ def looks_apart(colour: torch.Tensor, centroid: torch.Tensor, mask: torch.Tensor
     token's. Why: the looks-only goal's cross-entropy (``PolicyConfig.pointer_goal_dropout_aux``) is
     noise where the goal is one of several alike tokens (two grey bins named by side, identical lids
     over a remembered cube); there it taught the colour match to override the token term
-    (session 14: the touch goal right on 0% of held-out steps). On held-out GM-HiddenBin-v1 steps the
+    (session 14: the touch goal over 5 cm off on every held-out step). On held-out GM-HiddenBin-v1 steps the
     default margin keeps every pick_place goal (a marker), 1% of put_in_bin's (a bin) and 21% of
     touch's (session 14)."""
     looks = torch.cat([colour, centroid[..., 2:] * 10], -1)  # [B,N,4]
@@ -214,8 +214,10 @@ class TargetPointer(TensorDictModuleBase):
     also feed the backbone and the action prior, and those runs lost ``put_in_bin`` closed loop.
     ``goal_dropout_aux=True`` (``PolicyConfig.pointer_goal_dropout_aux``, with ``goal_token_dropout=p``)
     drops nothing that acts: in training the looks-only goal attention is written to
-    ``("policy","goal_attention_looks")`` [B,N_o] for a cross-entropy weighted p (``pointer_loss``), and
-    the offsets, the backbone and the action prior see the full choice on every sample.
+    ``("policy","goal_attention_looks")`` [B,N_o] for a cross-entropy weighted p (``pointer_loss``, on the
+    steps ``looks_apart`` keeps), and the offsets, the backbone and the action prior see the full choice
+    on every sample. Measured (session 14, only the new heads trained): held-out pick_place goal over
+    5 cm on 9% of steps (57% before), put_in_bin kept closed loop.
 
     ``goal_colour=True`` (``PolicyConfig.pointer_goal_colour``): the goal logits also fall with each
     token's squared rgb distance to a colour predicted from the instruction and tau, times a gate
