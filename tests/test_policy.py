@@ -407,13 +407,13 @@ def test_target_head_learns_the_grounding_offsets(cfg, head, switches):
     episode.set(("privileged", "goal_pos"), torch.tensor([-0.4, 0.0, 0.9]).expand(t, 3))
     cached = cache_episode(episode, encoder, text, cfg.policy.horizon)
     assert cached["target_slot"].shape == cached["goal_slot"].shape == (t,)  # the pointer's two classification labels
+    grasped = torch.tensor([False, True] * (t // 2))
     held = episode.clone().set(("privileged", "goal_pos"), episode.get(("privileged", "object_pose"))[:, 0, :3])
-    held.set(("privileged", "is_grasped"), torch.tensor([False, True] * (t // 2)))
-    held = cache_episode(held, encoder, text, cfg.policy.horizon)  # the goal on the box itself
+    held = cache_episode(held.set(("privileged", "is_grasped"), grasped), encoder, text, cfg.policy.horizon)  # the goal on the box
     on_box = held["target_slot"] >= 0
     assert on_box.any()
-    assert (held["goal_slot"] == held["target_slot"])[on_box & ~torch.tensor([False, True] * (t // 2))].all()
-    assert (held["goal_slot"] != held["target_slot"])[on_box & torch.tensor([False, True] * (t // 2))].all()  # held: not its own goal
+    assert (held["goal_slot"] == held["target_slot"])[on_box & ~grasped].all()  # a touch: the box is its own goal
+    assert (held["goal_slot"] != held["target_slot"])[on_box & grasped].all()  # held, it is not
     tcp = episode.get(("obs", "proprio"))[:, -7:-4]
     label = cached["target_offset"]
     torch.testing.assert_close(label[:, :3], ((torch.tensor([0.1, 0.2, 0.02]) - tcp) / 0.1).clamp(-5, 5))
