@@ -156,11 +156,11 @@ class CompletionHead(TensorDictModuleBase):
     def __init__(self, dim: int, cues: bool = False, text_dim: int = 0, time_bands: int = 0, t_max: int = 1,
                  subtask_key=("policy", "subtask")):
         super().__init__()
+        if cues and (text_dim <= 0 or time_bands <= 0):
+            raise ValueError(f"CompletionHead(cues=True) needs text_dim and time_bands > 0, got {text_dim}, {time_bands}")
         self.net = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(), nn.Linear(dim, 1))
         self.cues = _zero_mlp(6 * 9 + 2 + text_dim + 2 * time_bands, 1, hidden=dim) if cues else None
         if cues:
-            if text_dim <= 0 or time_bands <= 0:
-                raise ValueError(f"CompletionHead(cues=True) needs text_dim and time_bands > 0, got {text_dim}, {time_bands}")
             self.in_keys = self.in_keys + [("policy", "target_offset"), ("obs", "proprio"), ("task", "text_embedding"),
                                            subtask_key]
         self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
