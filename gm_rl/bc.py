@@ -249,8 +249,9 @@ class SequenceBC:
             if looks is not None:  # (training mode only)
                 centroid, tokens = td.get(("objects", "centroid")), looks.shape[-1]
                 colour = pool_objects(td.get(("live", "color")).to(centroid.dtype), td.get(("live", "group")), tokens)
-                apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal.reshape(-1))
-                looks_goal = torch.where(apart, goal.reshape(-1), torch.full_like(goal.reshape(-1), -1))
+                goal = goal.reshape(-1)
+                apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal)
+                looks_goal = torch.where(apart, goal, torch.full_like(goal, -1))
             return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
                                 td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
                                 goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout)

@@ -299,7 +299,7 @@ class TargetPointer(TensorDictModuleBase):
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5
-        if self.training and self.goal_token_dropout > 0 and self.goal_dropout_aux:
+        if self.training and self.goal_dropout_aux:  # (the constructor made sure goal_token_dropout > 0)
             # the looks-only goal, for an auxiliary cross-entropy only: what acts stays the full choice
             tensordict.set(("policy", "goal_attention_looks"), looks_logits.masked_fill(~mask, -1e9).softmax(-1))
         elif self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone

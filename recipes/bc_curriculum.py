@@ -186,7 +186,7 @@ def freeze_except(policy, names: str) -> int:
         raise ValueError(f"--train-only: no trainable parameter name contains {missing}")
     for n, p in trainable.items():
         p.requires_grad_(any(k in n for k in keep))
-    return sum(1 for n in trainable if any(k in n for k in keep))
+    return sum(p.requires_grad for p in trainable.values())
 
 
 def main(argv=None):
