@@ -361,12 +361,15 @@ class SequenceBC:
         logit = self.forward_step(stale).get(("policy", "completion_logit"))
         return CompletionHead.loss(logit, torch.ones_like(logit), stale.get("mask"), pos_weight=1.0, parts=True)
 
-    def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int):
-        """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory)."""
+    def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int, outputs: list | None = None):
+        """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory);
+        the step's outputs [B] are appended to ``outputs`` when given."""
         td = batch[:, t].clone(False)
         td.set("memory", memory)
         td.set("step_count", torch.full((batch.shape[0], 1), t, dtype=torch.int64, device=self.device))
         td = self.forward_step(td)
+        if outputs is not None:
+            outputs.append(td)
         before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
         return self.step_losses(td, memory, before)
 
@@ -381,6 +384,18 @@ class SequenceBC:
             losses, memory = self._advance(batch, memory, t)
             steps.append(losses)
         return {k: float(torch.stack([s[k] for s in steps]).mean()) for k in LOSS_TERMS}
+
+    @torch.no_grad()
+    def replay(self, batch: TensorDictBase) -> list:
+        """Every step's outputs (a list of T TensorDicts [B]) of a [B, T] batch run from each episode's
+        start with the memory threaded through time and committed as in ``step``, without an
+        optimiser step: what a sequence-trained read of the memory sees (``recipes/label_fit.py --memory``)."""
+        batch = self._prepare(batch)
+        memory = self.memory.initial_state(batch.shape[0], device=self.device)
+        outputs = []
+        for t in range(batch.shape[1]):
+            _, memory = self._advance(batch, memory, t, outputs)
+        return outputs
 
     def step(self, batch: TensorDictBase) -> dict:
         """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""

@@ -41,6 +41,7 @@ class MemoryConfig:
     existence_threshold: float = 0.1  # theta_e: prune below
     init_existence: float = 0.9  # existence of freshly inserted Gaussians
     visibility_aware: bool = False  # decay existence only where a slot is observable (DESIGN section 5)
+    visibility_margin: float = 0.03  # metres, visibility_aware: a slot up to this far behind the observed surface counts as observable
     fixed_eta: float | None = None  # passive memory ablation: a constant gate (overrides eta_mode)
     eta_mode: str = "mlp"  # "mlp": sigma(MLP_eta([h~; w; PE_T])) | "evidence": sigma(a log(w + eps) + b)
     #   (the evidence gate reads w as the existence update does: times the slot's object size, MemoryWriter)
@@ -122,6 +123,7 @@ class PolicyConfig:
     pointer_goal_token_dropout: float = 0.0  # with pointer_goal_looks: share of training samples whose goal keys lose the UMA-token term (TargetPointer)
     pointer_goal_dropout_aux: bool = False  # with the dropout and the goal label: the looks-only goal only feeds an auxiliary CE weighted by it (where target_head.looks_apart), all samples act on the full goal
     pointer_goal_colour: bool = False  # the goal logits also match each token's colour to one predicted from the instruction (TargetPointer)
+    pointer_goal_memory: bool = False  # with pointer_goal_colour: the goal logits also see whether the memory under each token holds a colour predicted from the instruction (TargetPointer)
     completion_cues: bool = False  # beyond the paper: the completion head also reads the pointer's offsets, fingers, instruction, tau (CompletionHead)
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)

@@ -133,7 +133,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
                         relation=p.pointer_relation, goal_looks=p.pointer_goal_looks, hard=p.pointer_hard, hue=p.pointer_hue,
                         goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour,
-                        goal_dropout_aux=p.pointer_goal_dropout_aux)] if pointer else []) + [
+                        goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

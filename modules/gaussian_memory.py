@@ -235,6 +235,7 @@ class GaussianMemory(TensorDictModuleBase):
                 visible = visible_slots(
                     memory.get("mean"), memory.get("valid"), tensordict.get(("obs", "depth")),
                     tensordict.get(("obs", "intrinsics")), tensordict.get(("obs", "cam2world")),
+                    margin=self.cfg.memory.visibility_margin,
                 )
             new_memory, stats = self.writer(
                 memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible

@@ -30,6 +30,10 @@ from gm_rl.modules.gaussian_tokens import pool_objects
 UNIT = 0.1  # metres per unit: one pd_ee_delta_pose position step
 GOAL_COLOUR_SCALE = 20.0  # goal_colour: logits per unit gate per squared rgb distance (palette colours are >= ~0.05 apart)
 CLIP = 5.0  # units: labels beyond 0.5 m are clipped (far targets only need a direction)
+MEMORY_CUE_RADIUS = 0.04  # metres: memory_colour_cue's xy footprint (a bin's inner half width is 5.5 cm)
+MEMORY_CUE_SHARPNESS = 5.0  # per squared rgb distance: loose, so a fresh head's near-black colour still ranks colours
+MEMORY_CUE_HEADROOM = 0.02  # metres: memory Gaussians up to this far above a token's centroid count as under it
+MEMORY_CUE_SCALE = 10.0  # goal logits per unit gate per unit cue
 
 
 def fourier(offset: torch.Tensor, bands: int = 4) -> torch.Tensor:
@@ -105,6 +109,27 @@ def looks_apart(colour: torch.Tensor, centroid: torch.Tensor, mask: torch.Tensor
     other = mask.bool() & ~torch.nn.functional.one_hot(slot.clamp(min=0), looks.shape[1]).bool()
     nearest = dist.masked_fill(~other, float("inf")).amin(-1)
     return has & (nearest > margin)
+
+
+def memory_colour_cue(mem_mean: torch.Tensor, mem_colour: torch.Tensor, mem_weight: torch.Tensor, centroid: torch.Tensor,
+                      want: torch.Tensor, radius: float = MEMORY_CUE_RADIUS, sharpness: float = MEMORY_CUE_SHARPNESS,
+                      headroom: float = MEMORY_CUE_HEADROOM) -> torch.Tensor:
+    """Whether the memory holds a Gaussian of a wanted colour under each object token, in [0, 1].
+
+    mem_mean [B,N,3] metres world, mem_colour [B,N,3] rgb, mem_weight [B,N] (existence x valid),
+    centroid [B,N_o,3] metres world (the live object tokens), want [B,3] rgb -> [B,N_o]: a soft OR
+    over the memory Gaussians i, 1 - prod_i (1 - p_ij), of p_ij = weight_i * exp(-d_xy(i, j)^2 / 2
+    radius^2) * [z_i < z_j + headroom] * exp(-sharpness |c_i - want|^2). "The lid of the bin that holds
+    the red cube": the red cube's Gaussians stay in the memory under the lid that hides it, so that
+    lid's cue is higher than the other, identical lid's; a marker named by colour gets it from its
+    own Gaussians. A soft OR because it only grows with every Gaussian added, whatever the wanted
+    colour (an average over the footprint let the lids' shared grey outweigh the cube, and a max
+    passes the gradient to one Gaussian: both stalled a fresh head on the test's toy scenes)."""
+    d_xy = (centroid[:, :, None, :2] - mem_mean[:, None, :, :2]).pow(2).sum(-1)  # [B,N_o,N]
+    below = (mem_mean[:, None, :, 2] < centroid[:, :, None, 2] + headroom).to(mem_mean.dtype)
+    match = (-sharpness * (mem_colour - want[:, None]).pow(2).sum(-1)).exp() * mem_weight  # [B,N]
+    p = (-d_xy / (2 * radius ** 2)).exp() * below * match[:, None]  # [B,N_o,N]
+    return 1 - torch.log1p(-p.clamp(max=1 - 1e-4)).sum(-1).exp()
 
 
 def hue_features(colour: torch.Tensor) -> torch.Tensor:
@@ -228,6 +253,16 @@ class TargetPointer(TensorDictModuleBase):
     on the standardised instruction (``set_text_statistics``) and trained with the goal label and
     token dropout, 94% of held-out pick_place steps on the named marker (46% on the raw embedding).
 
+    ``goal_memory=True`` (``PolicyConfig.pointer_goal_memory``, with ``goal_colour``): the goal logits also
+    rise with ``memory_colour_cue``: how well the memory Gaussians under each token match a colour
+    predicted from the instruction and tau, times a gate predicted with it. Why: "touch the lid of
+    the bin that holds the red cube" names two identical lids; what tells them apart is the red
+    cube's Gaussians that the memory keeps under one of them. The UMA token could carry that, but the
+    single-step phase trains with an empty memory (``SequenceBC.single_step``), so its keys never
+    learnt to; this cue reads the memory by position and colour, with 4 outputs to fit in sequence
+    mode. With an empty memory (single steps, ``policy.memory=False``) the cue is 0 everywhere.
+    Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
+
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
     [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
@@ -238,8 +273,12 @@ class TargetPointer(TensorDictModuleBase):
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
-                 goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False):
+                 goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
+                 goal_memory: bool = False):
         super().__init__()
+        if goal_memory and not goal_colour:
+            raise ValueError("TargetPointer(goal_memory=True) reads the instruction standardised by goal_colour's statistics: "
+                             "set goal_colour=True too (PolicyConfig.pointer_goal_colour)")
         if goal_token_dropout and not goal_looks:
             raise ValueError("TargetPointer(goal_token_dropout > 0) drops the goal keys' token term, which leaves them "
                              "nothing without goal_looks=True (PolicyConfig.pointer_goal_looks)")
@@ -253,6 +292,8 @@ class TargetPointer(TensorDictModuleBase):
             self.out_keys = list(self.out_keys) + [("policy", "goal_attention_looks")]
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
+        if goal_memory:
+            self.in_keys += [("memory", "mean"), ("memory", "color"), ("memory", "existence"), ("memory", "valid")]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
         # objects by colour, and with position in its keys it memorised the training layouts instead
         self.appearance = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
@@ -268,6 +309,12 @@ class TargetPointer(TensorDictModuleBase):
         self.hue = _zero_mlp(4, dim) if hue else None
         # goal_colour: the colour the goal should have (rgb) and how much it counts (a gate), from the text
         self.goal_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_colour else None
+        # goal_memory: the colour to look for in the memory under each token and its gate. The gate starts
+        # just above zero (a loaded pointer's choices move by < 0.1 logit) so that both outputs get a gradient
+        self.goal_memory = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_memory else None
+        if goal_memory:
+            with torch.no_grad():
+                self.goal_memory[-1].bias[3] = 0.01
         if goal_colour:  # the instruction embedding standardised over the training set (set_text_statistics)
             self.register_buffer("text_mean", torch.zeros(text_dim))
             self.register_buffer("text_std", torch.ones(text_dim))
@@ -298,6 +345,12 @@ class TargetPointer(TensorDictModuleBase):
             want = self.goal_colour(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate (start at zero)
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
+        if self.goal_memory is not None:
+            want = self.goal_memory(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate
+            weight = tensordict.get(("memory", "existence")).to(tokens.dtype) * tensordict.get(("memory", "valid")).to(tokens.dtype)
+            cue = memory_colour_cue(tensordict.get(("memory", "mean")).to(tokens.dtype), tensordict.get(("memory", "color")).to(tokens.dtype),
+                                    weight, centroid.to(tokens.dtype), want[:, :3])
+            looks_logits = looks_logits + want[:, 3:] * cue * MEMORY_CUE_SCALE
         token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5
         if self.training and self.goal_dropout_aux:  # (the constructor made sure goal_token_dropout > 0)
             # the looks-only goal, for an auxiliary cross-entropy only: what acts stays the full choice

@@ -3,7 +3,8 @@
     bash scripts/gm python recipes/label_fit.py runs/bc_curriculum/hb_funnel/checkpoint.pt data/dagger/hb_dagger_funnel/round_0
 
 Runs the policy on every step of the dataset as single-step training does (empty memory, teacher-
-forced sub-task index), relabelled with the current scripted expert (``--no-relabel``: the stored
+forced sub-task index; ``--memory``: as sequence-mode training does, the memory written through each
+episode), relabelled with the current scripted expert (``--no-relabel``: the stored
 labels), and prints the mean absolute error of the action it would execute (the prior's, or the
 diffusion head's first chunk step when the policy has no prior) against the label's position
 dims, for all steps, the steps with the object grasped, "carry near the goal, above it"
@@ -35,6 +36,10 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--min-subtasks", type=int, default=0, help="only episodes with at least this many sub-tasks")
     p.add_argument("--max-episodes", type=int, default=0, help="at most this many episodes (0: all)")
+    p.add_argument("--memory", action="store_true", help="thread the memory through each episode as sequence-mode "
+                   "training does (SequenceBC.replay) instead of single steps with an empty memory")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="config override, e.g. --set memory.capacity=4096")
     return p.parse_args(argv)
 
 
@@ -46,7 +51,7 @@ def main(args):
     from gm_rl.policy import find_module, load_policy
 
     torch.manual_seed(args.seed)
-    policy, _, _ = load_policy(args.checkpoint)
+    policy, _, _ = load_policy(args.checkpoint, args.overrides)
     find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
     dataset = DemoDataset(args.dataset)
     indices = [i for i in range(len(dataset)) if dataset.metas[i]["num_subtasks"] >= args.min_subtasks]
@@ -57,10 +62,13 @@ def main(args):
             "object_right": [], "goal_right": []}
     with torch.no_grad():
         for i, episode in zip(indices, cached):
-            td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
-            td.set("memory", trainer.memory.initial_state(td.shape[0]))
-            td.set("write_memory", torch.zeros(td.shape[0], 1, dtype=torch.bool))
-            td = trainer.forward_step(td)
+            if args.memory:
+                td = torch.cat(trainer.replay(episode.unsqueeze(0)), 0)  # [T]
+            else:
+                td = trainer._prepare(episode.clone(False).set("step_count", torch.arange(episode.shape[0]).unsqueeze(-1)))
+                td.set("memory", trainer.memory.initial_state(td.shape[0]))
+                td.set("write_memory", torch.zeros(td.shape[0], 1, dtype=torch.bool))
+                td = trainer.forward_step(td)
             if trainer.prior is not None:
                 predicted = td.get(PRIOR)[:, :3]
             else:

@@ -156,6 +156,20 @@ def test_visibility_aware_existence_keeps_occluded_gaussians():
     assert kept.sum() > 0
 
 
+def test_visibility_margin_decides_what_behind_the_surface_still_counts_as_seen():
+    # the covered box of the test above: 25 cm behind the big box's top, so a 1 m margin counts it as seen
+    torch.manual_seed(0)
+    cfg = small_config(**{"memory.visibility_aware": True, "memory.visibility_margin": 1.0})
+    modules = [GaussianEncoder(cfg.encoder, cfg.memory.feature_dim), ReadQueries(cfg), GaussianMemory(cfg)]
+    with torch.no_grad():
+        modules[2].writer.gamma.fill_(2.0)
+    memory = run(modules, scene(boxes=((0.0, 0.0, 0.05, 0.05),)), empty_memory(cfg.memory.spec(), 1), 0, cfg)["next", "memory"]
+    small_ids = memory["object_id"][memory["valid"] & (memory["mean"][..., 2] > 0.03)].unique()
+    for t in range(1, 8):
+        memory = run(modules, scene(boxes=((0.0, 0.0, 0.3, 0.12),)), memory, t, cfg)["next", "memory"]
+    assert not (torch.isin(memory["object_id"], small_ids) & memory["valid"]).any()  # seen, unmatched: pruned
+
+
 def test_cap_is_never_exceeded():
     torch.manual_seed(0)
     cfg = small_config(**{"memory.capacity": 64})

@@ -165,6 +165,41 @@ def test_completion_cues_need_the_pointer(cfg):
     assert not torch.equal(head.cues[-1].weight, before)  # L_complete reaches the cues in a BC step
 
 
+def test_goal_memory_cue_trains_only_where_the_memory_is_written(cfg):
+    from gm_rl.modules.target_head import TargetPointer
+
+    with pytest.raises(ValueError, match="goal_colour"):
+        make_policy(cfg.replace(**{"policy.pointer_goal_memory": True}))
+    cfg = cfg.replace(**{"policy.pointer_goal_memory": True, "policy.pointer_goal_colour": True,
+                         "policy.pointer_goal_label": True})
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    pointer = find_module(policy, TargetPointer)
+    assert ("memory", "color") in pointer.in_keys
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    head = pointer.goal_memory
+    trainer = SequenceBC(policy, torch.optim.SGD(head.parameters(), lr=1.0))
+    trainer.single_step(sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0)))
+    assert head[-1].weight.grad is None or not head[-1].weight.grad.any()  # an empty memory: no cue, no gradient
+    before = head[-1].weight.detach().clone()
+    trainer.step(collate(episodes))
+    assert not torch.equal(head[-1].weight, before)  # in sequence mode the memory is written and the cue learns
+
+
+def test_replay_threads_the_memory_through_the_episode(cfg):
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    episode = cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)
+    outputs = SequenceBC(policy, optimizer=None).replay(collate([episode]))
+    assert len(outputs) == episode.shape[0] and outputs[0].batch_size == torch.Size([1])
+    assert not outputs[0]["memory", "valid"].any()  # each step reads the memory committed before it
+    assert outputs[-1]["memory", "valid"].any()
+
+
 def test_memory_commit_every_k_and_at_events_and_off(cfg):
     assert write_due(torch.tensor([0, 1, 2, 3]), torch.tensor([False, True, False, False]), 2).tolist() == [True, True, True, False]
     spec = cfg.memory.spec()

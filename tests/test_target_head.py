@@ -317,3 +317,77 @@ def test_a_goal_colour_checkpoint_without_text_statistics_loads_as_unstandardise
     fresh.set_text_statistics(torch.randn(20, 8))
     fresh.load_state_dict(old)  # strict: the statistics are filled in
     assert torch.equal(fresh.text_mean, torch.zeros(8)) and torch.equal(fresh.text_std, torch.ones(8))
+
+
+def test_memory_colour_cue_finds_the_wanted_colour_under_a_token_only():
+    from gm_rl.modules.target_head import memory_colour_cue
+
+    lids = torch.tensor([[[0.05, 0.17, 0.075], [0.05, -0.17, 0.075]]])  # [1,2,3]
+    red, grey = [0.8, 0.1, 0.1], [0.6, 0.6, 0.6]
+    mean = torch.tensor([[[0.05, 0.17, 0.08], [0.05, -0.17, 0.08], [0.07, 0.15, 0.03], [0.05, -0.17, 0.3]]])
+    colour = torch.tensor([[grey, grey, red, red]])  # the red cube in the left bin; a red Gaussian far above the right lid
+    want = torch.tensor([red])
+    cue = memory_colour_cue(mean, colour, torch.ones(1, 4), lids, want)
+    assert cue[0, 0] > 0.4 and cue[0, 1] < 0.1  # the right lid's share comes from its grey Gaussian alone
+    gone = memory_colour_cue(mean, colour, torch.tensor([[1.0, 1.0, 0.0, 1.0]]), lids, want)  # the cube's Gaussian pruned
+    assert gone[0, 0] < 0.1
+
+
+def _hidden_cube_scenes(b: int, generator: torch.Generator):
+    """b scenes of two identical lid tokens (same looks, same UMA token) and a memory holding a cube of
+    the named colour (one of 4) under one of them, grey Gaussians over both: the goal is that lid."""
+    from tensordict import TensorDict
+
+    palette = torch.tensor([[0.85, 0.3, 0.3], [0.3, 0.75, 0.4], [0.3, 0.5, 0.85], [0.9, 0.65, 0.25]])
+    named = torch.randint(4, (b,), generator=generator)
+    goal = torch.randint(2, (b,), generator=generator)
+    y = 0.15 + 0.04 * torch.rand(b, 2, generator=generator)
+    lids = torch.stack([torch.full((b,), 0.06), y[:, 0], torch.full((b,), 0.075)], -1)
+    lids = torch.stack([lids, lids * torch.tensor([1.0, -1.0, 1.0])], 1)  # [b,2,3]: left and right
+    lids[:, 1, 1] = -y[:, 1]
+    cube = lids.gather(1, goal.view(b, 1, 1).expand(b, 1, 3)).squeeze(1) + torch.tensor([0.01, -0.01, -0.045])
+    mean = torch.stack([lids[:, 0], lids[:, 1], cube], 1)  # [b,3,3]
+    colour = torch.stack([torch.full((b, 3), 0.6), torch.full((b, 3), 0.6), palette[named]], 1)
+    text = torch.nn.functional.one_hot(named, 8).float() + 0.05 * torch.randn(b, 8, generator=generator)
+    token = torch.randn(b, 1, 16, generator=generator).expand(b, 2, 16)
+    td = TensorDict({
+        ("uma", "q_obs"): token, ("objects", "centroid"): lids,
+        ("objects", "mask"): torch.ones(b, 2, dtype=torch.bool), ("objects", "count"): torch.full((b, 2), 2),
+        ("live", "color"): torch.full((b, 4, 3), 0.6), ("live", "group"): torch.tensor([0, 0, 1, 1]).repeat(b, 1),
+        ("obs", "proprio"): torch.zeros(b, 25), ("task", "text_embedding"): text,
+        ("task", "subtask"): torch.zeros(b, 1, dtype=torch.int64),
+        ("memory", "mean"): mean, ("memory", "color"): colour, ("memory", "existence"): torch.full((b, 3), 0.9),
+        ("memory", "valid"): torch.ones(b, 3, dtype=torch.bool),
+    }, [b])
+    return td, goal
+
+
+def test_goal_memory_learns_which_lid_hides_the_named_cube_and_starts_near_the_pointer_without_it():
+    import pytest
+
+    with pytest.raises(ValueError, match="goal_colour"):
+        TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_memory=True)
+    torch.manual_seed(0)
+    plain = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), goal_colour=True)
+    pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), goal_colour=True,
+                            goal_memory=True)
+    pointer.load_state_dict(plain.state_dict(), strict=False)
+    test, goal = _hidden_cube_scenes(300, torch.Generator().manual_seed(1))
+    att = pointer(test.clone())["policy", "target_attention"][:, 1]
+    torch.testing.assert_close(att, plain(test.clone())["policy", "target_attention"][:, 1], atol=0.03, rtol=0)
+    empty = test.clone()
+    empty.set(("memory", "valid"), torch.zeros(300, 3, dtype=torch.bool))  # an empty memory: no cue at all
+    torch.testing.assert_close(pointer(empty)["policy", "target_attention"], plain(empty.clone())["policy", "target_attention"])
+    plain_choice = plain(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
+    assert ((plain_choice == goal).float().mean() - 0.5).abs() < 0.15  # the lids alone: chance
+    opt = torch.optim.Adam(pointer.goal_memory.parameters(), lr=1e-2)  # only the memory cue learns
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(150):
+        td, label = _hidden_cube_scenes(64, gen)
+        att = pointer(td)["policy", "target_attention"][:, 1]
+        loss = -(att.gather(1, label[:, None]) + 1e-6).log().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
+    assert (chosen == goal).float().mean() > 0.9
