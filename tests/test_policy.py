@@ -148,6 +148,13 @@ def test_completion_cues_start_at_zero_and_learn_what_the_context_lacks():
         head(test.exclude(("policy", "target_offset")))
 
 
+def _cached_synthetic_episode(policy, cfg):
+    """``synthetic_episode()`` through ``policy``'s frozen encoder and text encoder (seeded), as training caches it."""
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    return cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)
+
+
 def test_completion_cues_need_the_pointer(cfg):
     with pytest.raises(ValueError, match="completion_cues"):
         make_policy(cfg.replace(**{"policy.completion_cues": True, "policy.target_head": "mlp"}))
@@ -156,9 +163,7 @@ def test_completion_cues_need_the_pointer(cfg):
     policy = make_policy(cfg)
     head = find_module(policy, CompletionHead)
     assert ("policy", "target_offset") in head.in_keys
-    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
-    encoder.generator = torch.Generator().manual_seed(0)
-    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    episodes = [_cached_synthetic_episode(policy, cfg)]
     trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3))
     before = head.cues[-1].weight.detach().clone()
     trainer.single_step(sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0)))
@@ -176,9 +181,7 @@ def test_goal_memory_cue_trains_only_where_the_memory_is_written(cfg):
     policy = make_policy(cfg)
     pointer = find_module(policy, TargetPointer)
     assert ("memory", "color") in pointer.in_keys
-    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
-    encoder.generator = torch.Generator().manual_seed(0)
-    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    episodes = [_cached_synthetic_episode(policy, cfg)]
     head = pointer.goal_memory
     trainer = SequenceBC(policy, torch.optim.SGD(head.parameters(), lr=1.0))
     trainer.single_step(sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0)))
@@ -191,9 +194,7 @@ def test_goal_memory_cue_trains_only_where_the_memory_is_written(cfg):
 def test_replay_threads_the_memory_through_the_episode(cfg):
     torch.manual_seed(0)
     policy = make_policy(cfg)
-    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
-    encoder.generator = torch.Generator().manual_seed(0)
-    episode = cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)
+    episode = _cached_synthetic_episode(policy, cfg)
     outputs = SequenceBC(policy, optimizer=None).replay(collate([episode]))
     assert len(outputs) == episode.shape[0] and outputs[0].batch_size == torch.Size([1])
     assert not outputs[0]["memory", "valid"].any()  # each step reads the memory committed before it
@@ -353,9 +354,7 @@ def test_memory_only_bc_trains_the_write_stream_alone(cfg):
 def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
     torch.manual_seed(0)
     policy = make_policy(cfg)
-    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
-    encoder.generator = torch.Generator().manual_seed(0)
-    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    episodes = [_cached_synthetic_episode(policy, cfg)]
     batch = sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0))
     assert batch.shape == (8,) and batch["step_count"].shape == (8, 1)
     for i in range(8):  # each sampled row is the cached step its step_count names
@@ -402,9 +401,7 @@ def test_stale_subtask_share_teaches_the_head_to_fire_one_sub_task_late(cfg):
     torch.manual_seed(0)
     cfg = cfg.replace(**{"policy.stale_subtask_share": 1.0, "policy.stale_subtask_window": 10})
     policy = make_policy(cfg)
-    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
-    encoder.generator = torch.Generator().manual_seed(0)
-    episodes = [cache_episode(synthetic_episode(), encoder, text, cfg.policy.horizon)]
+    episodes = [_cached_synthetic_episode(policy, cfg)]
     batch = sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0))
     stale = stale_subtask_steps(batch, 1.0, 10)
     assert stale is not None and (stale["task", "subtask"] == 0).all()

@@ -283,19 +283,24 @@ def _colour_scenes(b: int, generator: torch.Generator):
     return td, goal
 
 
-def test_goal_colour_learns_the_named_colour_on_new_layouts_and_starts_without_effect():
-    plain, pointer = _plain_and_switched(goal_colour=True)
-    test, goal = _colour_scenes(300, torch.Generator().manual_seed(1))
-    torch.testing.assert_close(pointer(test.clone())["policy", "target_attention"], plain(test.clone())["policy", "target_attention"])
-    opt = torch.optim.Adam(pointer.goal_colour.parameters(), lr=1e-2)  # only the colour match learns
+def _fit_goal(pointer, head, scenes, steps: int = 150):
+    """Fit ``head``'s parameters alone on the goal cross-entropy over ``scenes(64, generator)`` batches."""
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
     gen = torch.Generator().manual_seed(0)
-    for _ in range(150):
-        td, label = _colour_scenes(64, gen)
+    for _ in range(steps):
+        td, label = scenes(64, gen)
         att = pointer(td)["policy", "target_attention"][:, 1]
         loss = -(att.gather(1, label[:, None]) + 1e-6).log().mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
+
+
+def test_goal_colour_learns_the_named_colour_on_new_layouts_and_starts_without_effect():
+    plain, pointer = _plain_and_switched(goal_colour=True)
+    test, goal = _colour_scenes(300, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(pointer(test.clone())["policy", "target_attention"], plain(test.clone())["policy", "target_attention"])
+    _fit_goal(pointer, pointer.goal_colour, _colour_scenes)  # only the colour match learns
     chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
     assert (chosen == goal).float().mean() > 0.9
 
@@ -380,14 +385,6 @@ def test_goal_memory_learns_which_lid_hides_the_named_cube_and_starts_near_the_p
     torch.testing.assert_close(pointer(empty)["policy", "target_attention"], plain(empty.clone())["policy", "target_attention"])
     plain_choice = plain(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
     assert ((plain_choice == goal).float().mean() - 0.5).abs() < 0.15  # the lids alone: chance
-    opt = torch.optim.Adam(pointer.goal_memory.parameters(), lr=1e-2)  # only the memory cue learns
-    gen = torch.Generator().manual_seed(0)
-    for _ in range(150):
-        td, label = _hidden_cube_scenes(64, gen)
-        att = pointer(td)["policy", "target_attention"][:, 1]
-        loss = -(att.gather(1, label[:, None]) + 1e-6).log().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _fit_goal(pointer, pointer.goal_memory, _hidden_cube_scenes)  # only the memory cue learns
     chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
     assert (chosen == goal).float().mean() > 0.9
