@@ -254,13 +254,15 @@ class TargetPointer(TensorDictModuleBase):
     token dropout, 94% of held-out pick_place steps on the named marker (46% on the raw embedding).
 
     ``goal_memory=True`` (``PolicyConfig.pointer_goal_memory``, with ``goal_colour``): the goal logits also
-    rise with ``memory_colour_cue``: how well the memory Gaussians under each token match a colour
-    predicted from the instruction and tau, times a gate predicted with it. Why: "touch the lid of
+    rise with ``memory_colour_cue``: whether the memory holds Gaussians of a colour predicted from the
+    instruction and tau under each token, times a gate predicted with it. Why: "touch the lid of
     the bin that holds the red cube" names two identical lids; what tells them apart is the red
     cube's Gaussians that the memory keeps under one of them. The UMA token could carry that, but the
     single-step phase trains with an empty memory (``SequenceBC.single_step``), so its keys never
     learnt to; this cue reads the memory by position and colour, with 4 outputs to fit in sequence
     mode. With an empty memory (single steps, ``policy.memory=False``) the cue is 0 everywhere.
+    Measured (session 15): trained alone in sequence mode, it switched itself off (its colour left the
+    rgb range). The policy's memory had not kept the hidden cube: nothing was there to match.
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
