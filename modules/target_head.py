@@ -343,12 +343,13 @@ class TargetPointer(TensorDictModuleBase):
         looks_logits = torch.zeros(b, n, dtype=tokens.dtype, device=tokens.device)  # [B,N_o]: the goal by its looks
         if self.goal_looks is not None:
             looks_logits = (queries[:, 1:] * self.goal_looks(appearance)).sum(-1) / d ** 0.5
-        if self.goal_colour is not None:
-            want = self.goal_colour(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate (start at zero)
+        if self.goal_colour is not None:  # (goal_memory needs it: both read the standardised instruction)
+            standard = torch.cat([(text - self.text_mean) / self.text_std, time], -1)
+            want = self.goal_colour(standard)  # [B,4]: rgb, gate (start at zero)
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         if self.goal_memory is not None:
-            want = self.goal_memory(torch.cat([(text - self.text_mean) / self.text_std, time], -1))  # [B,4]: rgb, gate
+            want = self.goal_memory(standard)  # [B,4]: rgb, gate
             weight = tensordict.get(("memory", "existence")).to(tokens.dtype) * tensordict.get(("memory", "valid")).to(tokens.dtype)
             cue = memory_colour_cue(tensordict.get(("memory", "mean")).to(tokens.dtype), tensordict.get(("memory", "color")).to(tokens.dtype),
                                     weight, centroid.to(tokens.dtype), want[:, :3])
