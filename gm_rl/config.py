@@ -133,6 +133,7 @@ class PolicyConfig:
     pointer_hard: bool = False  # at inference the pointer takes its highest-scoring token instead of the softmax mix
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
+    insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)
     lambda_exist: float = 0.0  # beyond the paper: BCE of existence on whether a memory Gaussian is still on its body (losses.existence_loss)
     lambda_propose: float = 0.0  # beyond the paper: L_update on the write's eta = 1 proposal, bodies in view (losses.proposal_loss)
     relevance_weight: float = 5.0  # L_update weight of task-relevant (moved) bodies over static ones

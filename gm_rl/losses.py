@@ -119,7 +119,7 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
 
 
 def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torch.Tensor, obs_mask: torch.Tensor,
-                     memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5):
+                     memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5, robot: bool = False):
     """Which observation tokens the write should insert: those whose surface the memory does not hold
     where it is seen now.
 
@@ -131,7 +131,9 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     (the table under the arm) is not new each step while its memory copy is where it is, and a body
     that moved away from its copy is new where it now is (the stale copy is for existence to prune).
     Tokens whose majority is the robot carry no label (the arm moves every step: its memory copy is
-    always stale).
+    always stale); ``robot=True`` (``PolicyConfig.insert_robot_label``) labels them 0 instead: the arm's
+    state is in the proprio, and left unlabelled the head kept inserting it, a third of the memory
+    (session 15: a fitted writer inserted about 250 Gaussians a step and filled 1,024 slots in 3 steps).
     """
     n = obs_mask.shape[1]
     shifted = body_id + 1  # 0 robot, 1 background, k+1 object k
@@ -148,7 +150,9 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     held = torch.zeros(group.shape[0], n, device=group.device).scatter_add_(1, tokens, covered.to(counts.dtype))
     size = torch.zeros_like(held).scatter_add_(1, tokens, (group >= 0).to(counts.dtype))
     label = (held < min_covered * size).to(live_mean.dtype)
-    return label, obs_mask.bool() & (token_body >= 0) & (size > 0)
+    if robot:
+        label = label.masked_fill(token_body == -1, 0.0)
+    return label, obs_mask.bool() & ((token_body >= 0) | robot) & (size > 0)
 
 
 def insertion_loss(p_new: torch.Tensor, label: torch.Tensor, weight: torch.Tensor, parts: bool = False):

@@ -300,6 +300,8 @@ def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     assert label[0, 4] == 1.0  # a third covered: new
     assert insertion_labels(group, body, live, obs_mask, mem, min_covered=0.3)[0][0, 4] == 0.0
     assert weight[0].tolist() == [True, True, True, False, True, False]  # the robot and padding carry no label
+    robot_label, robot_weight = insertion_labels(group, body, live, obs_mask, mem, robot=True)
+    assert robot_label[0, 3] == 0.0 and robot_weight[0, 3]  # the robot labelled "do not insert"
     right = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.99, 0.5]])
     assert insertion_loss(right, label, weight) < insertion_loss(1 - right, label, weight)
 
