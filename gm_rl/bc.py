@@ -362,41 +362,37 @@ class SequenceBC:
         logit = self.forward_step(stale).get(("policy", "completion_logit"))
         return CompletionHead.loss(logit, torch.ones_like(logit), stale.get("mask"), pos_weight=1.0, parts=True)
 
-    def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int, outputs: list | None = None):
-        """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory);
-        the step's outputs [B] are appended to ``outputs`` when given."""
+    def _advance(self, batch: TensorDictBase, memory: TensorDictBase, t: int):
+        """Step t of a prepared [B, T] batch, reading ``memory``: (losses of the step, committed memory,
+        the step's outputs [B])."""
         td = batch[:, t].clone(False)
         td.set("memory", memory)
         td.set("step_count", torch.full((batch.shape[0], 1), t, dtype=torch.int64, device=self.device))
         td = self.forward_step(td)
-        if outputs is not None:
-            outputs.append(td)
         before = batch[:, max(t - 1, 0)].get(("privileged", "object_pose"))
-        return self.step_losses(td, memory, before)
+        return (*self.step_losses(td, memory, before), td)
+
+    def _rollout(self, batch: TensorDictBase):
+        """Yield (losses, outputs [B]) for every step of a [B, T] batch from each episode's start, the
+        memory threaded through time and committed as in ``step`` (no truncation, no optimiser step)."""
+        batch = self._prepare(batch)
+        memory = self.memory.initial_state(batch.shape[0], device=self.device)
+        for t in range(batch.shape[1]):
+            losses, memory, td = self._advance(batch, memory, t)
+            yield losses, td
 
     @torch.no_grad()
     def evaluate(self, batch: TensorDictBase) -> dict:
         """Mean losses per step of a [B, T] batch from each episode's start, with no gradient and no
         optimiser step (e.g. a held-out set): {term: float}."""
-        batch = self._prepare(batch)
-        memory = self.memory.initial_state(batch.shape[0], device=self.device)
-        steps = []
-        for t in range(batch.shape[1]):
-            losses, memory = self._advance(batch, memory, t)
-            steps.append(losses)
+        steps = [losses for losses, _ in self._rollout(batch)]
         return {k: float(torch.stack([s[k] for s in steps]).mean()) for k in LOSS_TERMS}
 
     @torch.no_grad()
     def replay(self, batch: TensorDictBase) -> list:
-        """Every step's outputs (a list of T TensorDicts [B]) of a [B, T] batch run from each episode's
-        start with the memory threaded through time and committed as in ``step``, without an
-        optimiser step: what a sequence-trained read of the memory sees (``recipes/label_fit.py --memory``)."""
-        batch = self._prepare(batch)
-        memory = self.memory.initial_state(batch.shape[0], device=self.device)
-        outputs = []
-        for t in range(batch.shape[1]):
-            _, memory = self._advance(batch, memory, t, outputs)
-        return outputs
+        """Every step's outputs (a list of T TensorDicts [B]) of a [B, T] batch run as ``evaluate`` runs
+        it: what a sequence-trained read of the memory sees (``recipes/label_fit.py --memory``)."""
+        return [td for _, td in self._rollout(batch)]
 
     def step(self, batch: TensorDictBase) -> dict:
         """Train on a [B, T] batch from each episode's start; one optimiser step per tbptt window."""
@@ -408,7 +404,7 @@ class SequenceBC:
             memory = memory.detach()
             window = []
             for t in range(start, min(start + self.tbptt, horizon)):
-                losses, memory = self._advance(batch, memory, t)
+                losses, memory, _ = self._advance(batch, memory, t)
                 window.append(losses)
             mean = {k: torch.stack([w[k] for w in window]).mean() for k in LOSS_TERMS}
             self._optimize(self.weighted(mean))
