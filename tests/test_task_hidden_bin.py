@@ -7,7 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 from gm_rl.envs import make_expert
 from gm_rl.envs.experts import primitives as P
-from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_TOP
+from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_CLOSE_DELAY, LID_TOP, TOUCH_WAIT_HEIGHT
 
 pytestmark = pytest.mark.sim
 
@@ -89,12 +89,38 @@ def test_success_survives_the_reset_that_follows_it(cached_env):
     assert bool(roll["next", "success"].reshape(-1)[done[0]])
 
 
+def test_lids_close_a_few_steps_after_put_in_bin(cached_env):
+    """The lids stay open LID_CLOSE_DELAY steps after put_in_bin completes, so the views show the cube
+    resting in its bin; meanwhile the touch goal hovers above where the lid will be, and no touch counts."""
+    env = cached_env(ENV_ID, "three_view", 64)
+    expert = make_expert(env)
+    u = env.unwrapped
+    td = _reset(env, 6, 2)
+    cube_k = _object_index(env, "cube") + 1
+    td = _run_expert_until(env, td, expert, lambda t: t["task", "subtask"].item() == 1, 120)
+    assert td["task", "subtask_done"].all() and not td["privileged", "lids_closed"].any()
+    holder = int(td["privileged", "cube_bin"])
+    assert bool(u._in_bin(u.cube.pose.p)[0, holder])
+    assert (td["privileged", "segmentation"] == cube_k).any()  # seen where it rests
+    goal = td["privileged", "goal_pos"][0]
+    assert torch.allclose(goal[:2], u.bin_xy[0, holder], atol=1e-5)
+    assert abs(float(goal[2]) - (LID_TOP + 0.008 + TOUCH_WAIT_HEIGHT)) < 1e-5
+    for step in range(LID_CLOSE_DELAY):
+        assert not td["privileged", "lids_closed"].any(), step
+        td = env.step(expert(td))["next"]
+        assert not td["done"].any()
+    assert td["privileged", "lids_closed"].all()
+    assert not (td["privileged", "segmentation"] == cube_k).any()
+    assert abs(float(td["privileged", "goal_pos"][0, 2]) - (LID_TOP + 0.008)) < 1e-5
+    lids = td["privileged", "lid_pose"][0, :, :3]
+    assert torch.allclose(lids[:, :2], u.bin_xy[0], atol=1e-5)
+
+
 def test_touching_the_wrong_lid_fails(cached_env):
     env = cached_env(ENV_ID, "none", 64)
     expert = make_expert(env)
     td = _reset(env, 4, 2)
-    td = _run_expert_until(env, td, expert, lambda t: t["task", "subtask"].item() == 1, 120)
-    assert td["privileged", "lids_closed"].all()
+    td = _run_expert_until(env, td, expert, lambda t: t["privileged", "lids_closed"].all(), 120)
     wrong = 1 - int(td["privileged", "cube_bin"])
     lid = td["privileged", "lid_pose"][0, wrong, :3]
     yaw = P.yaw_of(td["privileged", "tcp_pose"][:, 3:])
@@ -191,7 +217,7 @@ def test_hidden_at_last_subtask_three_view(cached_env):
     td = _reset(env, 6, 2)
     cube_k = _object_index(env, "cube") + 1  # privileged segmentation ids are object index + 1
     assert (td["privileged", "segmentation"] == cube_k).any()  # visible before the lids close
-    td = _run_expert_until(env, td, expert, lambda t: t["task", "subtask"].item() == 1, 120)
+    td = _run_expert_until(env, td, expert, lambda t: t["privileged", "lids_closed"].all(), 120)
     instruction = td["task", "instruction"][0]
     assert "left" not in instruction and "right" not in instruction
     assert not (td["privileged", "segmentation"] == cube_k).any()

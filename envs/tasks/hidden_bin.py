@@ -12,8 +12,10 @@ per reset ``options={"num_subtasks": k}``):
 
 1. ``put_in_bin``: "put the <colour> cube in the <left|right> bin". *Left* is the bin at +y, the
    robot's left (the robot stands at x = -0.615 facing +x); in the front camera image it is on the
-   right-hand side. After completion both lids are placed onto their bins (kinematically, in the
-   same step), hiding the cube.
+   right-hand side. ``LID_CLOSE_DELAY`` control steps after completion both lids are placed onto
+   their bins (kinematically), hiding the cube. The delay lets the cameras see the cube resting in
+   its bin: closing in the completion step (revision 2) hid it while every view still showed it in
+   the gripper, so a memory never held it where it lay.
 2. ``pick_place`` (sub-tasks 2 .. n-1): "put the <colour> cube on the <colour> marker", moving
    distractor cubes onto flat visual-only markers (cycling through the distractors; a cube may be
    moved again to another free marker). Distractor cubes share colours (two of three are
@@ -41,7 +43,9 @@ per reset ``options={"num_subtasks": k}``):
 - ``pick_place``: a cube of the named colour is released within 2.5 cm (in xy) of the marker's
   centre, resting on the table.
 - ``touch_lid``: the TCP inside the correct lid's footprint and at most 2.5 cm above its top
-  surface; the same on the other lid is a failure (the episode terminates).
+  surface; the same on the other lid is a failure (the episode terminates). Neither counts before
+  the lids have closed; until then the privileged goal hovers ``TOUCH_WAIT_HEIGHT`` above where the
+  lid will be.
 The episode succeeds when the last sub-task completes.
 """
 from __future__ import annotations
@@ -85,6 +89,8 @@ MARKER_HALF_THICK = 0.0005
 NUM_DISTRACTORS = 3
 NUM_MARKERS = 4
 TOUCH_HEIGHT = 0.025  # TCP at most this far above the lid top counts as touching
+LID_CLOSE_DELAY = 4  # control steps from put_in_bin's completion to the lids closing
+TOUCH_WAIT_HEIGHT = 0.08  # the touch goal's height above the closed lid while the lids are still open
 PLACE_TOL = 0.025
 BIN_X_RANGE = (0.04, 0.09)
 BIN_Y_RANGE = (0.15, 0.19)
@@ -141,7 +147,9 @@ def _yaw_quat(yaw: np.ndarray) -> np.ndarray:
 
 @register_env("GM-HiddenBin-v1", max_episode_steps=600)
 class HiddenBinEnv(GMTaskEnv):
-    revision = 2  # 2: pick_place targets the twin nearer to the marker (1: an arbitrary one)
+    # 3: the lids close LID_CLOSE_DELAY steps after put_in_bin (2: in the same step);
+    # 2: pick_place targets the twin nearer to the marker (1: an arbitrary one)
+    revision = 3
 
     def __init__(self, *args, num_subtasks: int = 3, **kwargs):
         self.default_num_subtasks = self._check_num_subtasks(num_subtasks)
@@ -264,6 +272,7 @@ class HiddenBinEnv(GMTaskEnv):
             self.marker_xy = torch.zeros(self.num_envs, NUM_MARKERS, 2, device=self.device)
             self.cube_bin = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
             self.lids_closed = torch.zeros(self.num_envs, dtype=torch.bool, device=self.device)
+            self.lids_close_at = torch.full((self.num_envs,), -1, dtype=torch.long, device=self.device)
             self.episode_colours = [None] * self.num_envs
         self._grasp_step = None
         with torch.device(self.device):
@@ -286,6 +295,7 @@ class HiddenBinEnv(GMTaskEnv):
             self.bin_xy[env_idx] = bins.to(self.device)
             self.marker_xy[env_idx] = points[:, 1 + NUM_DISTRACTORS :].to(self.device)
             self.lids_closed[env_idx] = False
+            self.lids_close_at[env_idx] = -1
             b = len(idx)
             for j in range(2):
                 p = torch.zeros(b, 3)
@@ -380,9 +390,9 @@ class HiddenBinEnv(GMTaskEnv):
                         placed[i] = True
             else:
                 b = st.args["bin"]
-                pose[i] = lids[i, b]
-                goal[i] = lids[i, b, :3]
-                goal[i, 2] += LID_HALF_THICK + 0.008
+                pose[i] = lids[i, b] if self.lids_closed[i] else self._closed_lid_pose(i, b)
+                goal[i] = pose[i, :3]
+                goal[i, 2] += LID_HALF_THICK + 0.008 + (0.0 if self.lids_closed[i] else TOUCH_WAIT_HEIGHT)
         return kind, pose, goal, grasped, placed, wrong, speed
 
     def _subtask_status(self):
@@ -416,18 +426,39 @@ class HiddenBinEnv(GMTaskEnv):
                 progress[i] = 1.0 if placed[i] else (0.5 + 0.5 * carry if grasped[i] else 0.25 * reach)
         return done, fail, progress.clamp(0, 1)
 
+    def _closed_lid_pose(self, i: int, j: int) -> torch.Tensor:
+        """[7] where lid ``j`` of env ``i`` lies once closed: on its bin's walls, unrotated."""
+        pose = torch.tensor([0.0, 0.0, BIN_HEIGHT + LID_HALF_THICK, 1.0, 0.0, 0.0, 0.0], device=self.device)
+        pose[:2] = self.bin_xy[i, j]
+        return pose
+
+    def _elapsed(self) -> torch.Tensor:
+        """[n] int64 control steps elapsed in each env's episode."""
+        return torch.as_tensor(self.elapsed_steps, device=self.device).reshape(-1).expand(self.num_envs).long()
+
     def _on_subtask_completed(self, env_idx: list[int]) -> None:
-        close = [i for i in env_idx if self.subtask_index[i] == 1]  # the put_in_bin sub-task just finished
-        if not close:
+        due = [i for i in env_idx if self.subtask_index[i] == 1]  # the put_in_bin sub-task just finished
+        if due:
+            self.lids_close_at[due] = self._elapsed()[due] + LID_CLOSE_DELAY
+
+    def _close_due_lids(self) -> None:
+        """Place both lids onto their bins in the envs whose ``lids_close_at`` step has come."""
+        if not hasattr(self, "lids_close_at"):
+            return
+        close = ((self.lids_close_at >= 0) & (self._elapsed() >= self.lids_close_at) & ~self.lids_closed).nonzero().reshape(-1)
+        if len(close) == 0:
             return
         for j, lid in enumerate(self.lids):
             pose = lid.pose.raw_pose.clone()
-            for i in close:
-                pose[i, :3] = torch.tensor([0.0, 0.0, BIN_HEIGHT + LID_HALF_THICK], device=self.device)
-                pose[i, :2] = self.bin_xy[i, j]
-                pose[i, 3:] = torch.tensor([1.0, 0, 0, 0], device=self.device)
+            for i in close.tolist():
+                pose[i] = self._closed_lid_pose(i, j)
             lid.set_pose(Pose.create(pose))
         self.lids_closed[close] = True
+
+    def evaluate(self) -> dict:
+        # before the sub-task status, so a touch is judged against the lids where they now lie
+        self._close_due_lids()
+        return super().evaluate()
 
     # ------------------------------------------------------------------ privileged state
     def gm_privileged_state(self) -> dict:
