@@ -89,7 +89,7 @@ MARKER_HALF_THICK = 0.0005
 NUM_DISTRACTORS = 3
 NUM_MARKERS = 4
 TOUCH_HEIGHT = 0.025  # TCP at most this far above the lid top counts as touching
-LID_CLOSE_DELAY = 4  # control steps from put_in_bin's completion to the lids closing
+LID_CLOSE_DELAY = 4  # control steps from put_in_bin's completion to the lids closing (0: revision 2)
 TOUCH_WAIT_HEIGHT = 0.08  # the touch goal's height above the closed lid while the lids are still open
 PLACE_TOL = 0.025
 BIN_X_RANGE = (0.04, 0.09)
@@ -440,6 +440,7 @@ class HiddenBinEnv(GMTaskEnv):
         due = [i for i in env_idx if self.subtask_index[i] == 1]  # the put_in_bin sub-task just finished
         if due:
             self.lids_close_at[due] = self._elapsed()[due] + LID_CLOSE_DELAY
+            self._close_due_lids()  # a delay of 0 closes them in this step, as revision 2 did
 
     def _close_due_lids(self) -> None:
         """Place both lids onto their bins in the envs whose ``lids_close_at`` step has come."""
