@@ -188,6 +188,26 @@ def init_from_checkpoint(policy: TensorDictSequential, checkpoint: str) -> list:
     return fresh
 
 
+def load_parts(policy: TensorDictSequential, checkpoint: str, parts: list) -> list:
+    """Copy onto ``policy`` the entries of a BC checkpoint's state whose name contains one of ``parts``
+    (e.g. ``["module.3.writer.", "module.3.uma.match"]``: a write stream fitted on its own by
+    ``recipes/memory_fit.py``, put into a policy trained apart from it, as the decoupled read/write
+    variant allows). Names are the policy's ``state_dict`` keys, so both policies must be built alike;
+    a part that matches nothing, or an entry missing from ``policy`` or of another shape, is an error
+    naming it. Returns the copied names."""
+    theirs = {k: v for k, v in load_policy(checkpoint)[0].state_dict().items() if any(part in k for part in parts)}
+    unmatched = [part for part in parts if not any(part in k for k in theirs)]
+    if unmatched:
+        raise ValueError(f"{checkpoint}: no entry of its policy's state contains {unmatched}")
+    mine = policy.state_dict()
+    for key, value in theirs.items():
+        if key not in mine or mine[key].shape != value.shape:
+            got = "missing" if key not in mine else tuple(mine[key].shape)
+            raise ValueError(f"{checkpoint}: {key} {tuple(value.shape)} does not fit this policy's ({got})")
+    policy.load_state_dict({k: v.to(mine[k].device) for k, v in theirs.items()}, strict=False)
+    return sorted(theirs)
+
+
 def find_module(policy: TensorDictSequential, cls):
     """The first module of type ``cls`` in ``policy``."""
     for module in policy.module:

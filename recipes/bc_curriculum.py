@@ -54,6 +54,7 @@ class Args:
     tcp_jitter: float = 0.0  # metres: phase-1 steps get their TCP moved by N(0, s^2) and the expert's label there (gm_rl.data.tcp_jitter)
     tcp_jitter_share: float = 0.5  # the share of each phase-1 batch that --tcp-jitter moves
     init_from: str = ""  # a checkpoint whose policy weights start this run (a resumed run keeps its own)
+    init_parts: str = ""  # "CKPT:NAME,...": then the entries whose name contains a NAME from CKPT (gm_rl.policy.load_parts)
     lr_mult: str = ""  # "NAME=MULT,...": parameters whose name contains NAME train at MULT x the lr (e.g. a new head: goal_colour=30)
     train_only: str = ""  # "NAME,...": only parameters whose name contains a NAME train, the rest frozen ("": all)
     pretrain_iterations: int = 200  # phase 1: optimiser steps on shuffled single steps (empty memory)
@@ -200,7 +201,7 @@ def main(argv=None):
     from gm_rl.data import DemoDataset, collect_demos
     from gm_rl.data.relabel import expert_for
     from gm_rl.data.tcp_jitter import jitter_tcp
-    from gm_rl.policy import init_from_checkpoint, make_policy
+    from gm_rl.policy import init_from_checkpoint, load_parts, make_policy
     from gm_rl import report as reporting
 
     rank, world, device = init_distributed(args.device)
@@ -268,6 +269,12 @@ def main(argv=None):
         # modules the checkpoint predates (e.g. an action prior added to a trained policy) keep their init
         fresh = init_from_checkpoint(policy, args.init_from)
         print(f"initialised from {args.init_from}" + (f" (new modules, not loaded: {fresh})" if fresh else ""))
+    if args.init_parts and not os.path.exists(ckpt_path):
+        path, _, names = args.init_parts.rpartition(":")
+        if not path or not names:
+            raise ValueError(f"--init-parts wants CKPT:NAME,..., got {args.init_parts!r}")
+        copied = load_parts(policy, path, [n for n in names.split(",") if n])
+        print(f"{len(copied)} entries from {path} ({names})")
     if os.path.exists(ckpt_path):
         state = load_checkpoint(ckpt_path, map_location=device)
         changed = config_changes(state.get("config", {}), as_dict(cfg))

@@ -117,6 +117,34 @@ def test_a_policy_with_a_prior_starts_from_a_checkpoint_without_one(tmp_path):
         init_from_checkpoint(source, str(tmp_path / "r.pt"))
 
 
+def test_load_parts_puts_a_separately_fitted_write_stream_into_a_policy(tmp_path):
+    """``load_parts`` copies only the named entries (a decoupled write stream) and names what does not fit."""
+    from gm_rl.checkpoint import save_checkpoint
+    from gm_rl.config import as_dict, get_config
+    from gm_rl.policy import load_parts, make_policy
+
+    cfg = get_config("tiny").replace(**{"uma.readout": "decoupled"})
+    torch.manual_seed(0)
+    stream = make_policy(cfg)
+    save_checkpoint(dict(policy=stream.state_dict(), config=as_dict(cfg)), str(tmp_path / "s.pt"))
+    torch.manual_seed(1)
+    policy = make_policy(cfg)
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    parts = ["module.3.writer.", "module.3.uma.match"]
+    copied = load_parts(policy, str(tmp_path / "s.pt"), parts)
+    assert copied and all(any(p in k for p in parts) for k in copied)
+    assert any("match_layers" in k for k in copied) and not any("read_layers" in k for k in copied)
+    theirs, mine = stream.state_dict(), policy.state_dict()
+    for key, value in mine.items():
+        expected = theirs[key] if key in copied else before[key]
+        torch.testing.assert_close(value, expected, msg=key)
+    with pytest.raises(ValueError, match="no entry of its policy's state contains"):
+        load_parts(policy, str(tmp_path / "s.pt"), ["module.3.writer.", "no_such_module"])
+    wider = make_policy(cfg.replace(**{"uma.eta_hidden": 16}))
+    with pytest.raises(ValueError, match="does not fit this policy's"):
+        load_parts(wider, str(tmp_path / "s.pt"), ["module.3.writer.mlp_eta"])
+
+
 def test_dagger_rollouts_take_the_training_overrides():
     import sys
 
