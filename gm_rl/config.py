@@ -50,6 +50,13 @@ class MemoryConfig:
     displacement: str = "centroid"  # "centroid": DESIGN section 5's centroid offset | "surface": nearest-neighbour
     #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
+    write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
+    #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots the cameras see through
+    novelty_radius: float = 0.03  # metres, geometric: a live Gaussian is new without a memory one this close...
+    novelty_colour: float = 0.2  # ...whose rgb is within this distance
+    carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of
+    #   another colour this close to it, contradicts the slot (modules.memory_writer.contradicted_slots)
+    carve_decay: float = 0.25  # geometric: existence factor of a contradicted slot in a step (0.9 -> pruned in 2)
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
     tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
     label: bool = True  # carry ground-truth body labels for losses and metrics
@@ -182,6 +189,7 @@ PRESETS = {"tiny": Config, "paper": _paper}
 CHOICES = {
     "memory.eta_mode": ("mlp", "evidence"),
     "memory.displacement": ("centroid", "surface"),
+    "memory.write_rule": ("learned", "geometric"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),

@@ -41,7 +41,7 @@ from gm_rl.memory.ops import object_centroid_of_slots
 from gm_rl.memory.state import empty_memory, empty_slot_values, memory_keys, memory_specs
 from gm_rl.modules.decoupled_memory_attention import DecoupledMemoryAttention
 from gm_rl.modules.gaussian_tokens import GaussianTokenizer, pool_objects
-from gm_rl.modules.memory_writer import MemoryWriter, visible_slots
+from gm_rl.modules.memory_writer import MemoryWriter, contradicted_slots, visible_slots
 from gm_rl.modules.uma import UnifiedMemoryAttention
 
 IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
@@ -231,11 +231,17 @@ class GaussianMemory(TensorDictModuleBase):
         else:
             time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
             visible = None
-            if self.cfg.memory.visibility_aware:
+            mem = self.cfg.memory
+            if mem.write_rule == "geometric":
+                visible = contradicted_slots(
+                    memory.get("mean"), memory.get("color"), memory.get("valid"),
+                    *(tensordict.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")),
+                    margin=mem.carve_margin, colour_tol=mem.novelty_colour,
+                )
+            elif mem.visibility_aware:
                 visible = visible_slots(
-                    memory.get("mean"), memory.get("valid"), tensordict.get(("obs", "depth")),
-                    tensordict.get(("obs", "intrinsics")), tensordict.get(("obs", "cam2world")),
-                    margin=self.cfg.memory.visibility_margin,
+                    memory.get("mean"), memory.get("valid"),
+                    *(tensordict.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")), margin=mem.visibility_margin,
                 )
             new_memory, stats = self.writer(
                 memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible

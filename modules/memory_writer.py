@@ -47,17 +47,10 @@ from gm_rl.memory import ops
 EPS = 1e-6  # the paper's epsilon
 
 
-def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.03) -> torch.Tensor:
-    """Which memory Gaussians an observation could have seen: projected inside some view, in front
-    of the camera, and not behind the observed surface (depth + margin).
-
-    mean [B,N,3] metres world; valid [B,N]; depth [B,V,H,W] metres; intrinsics [B,V,3,3];
-    cam2world [B,V,4,4] (OpenCV) -> [B,N] bool.
-
-    Depth 0 or inf is "no hit" (nothing occludes the Gaussian there: visible); NaN is "unknown"
-    (the pixel saw nothing that can be trusted: not visible, so existence is left alone).
-    Float64 cameras or depth are cast to ``mean``'s dtype.
-    """
+def _project(mean, depth, intrinsics, cam2world, pixels: bool = False):
+    """Each slot in each view: (inside [B,V,N] bool: in front of the camera and inside the image,
+    z [B,V,N] metres along the optical axis, observed [B,V,N]: the depth image at its pixel; with
+    ``pixels``, also that pixel's flat index [B,V,N] into H*W)."""
     depth, intrinsics, cam2world = (x.to(mean.dtype) for x in (depth, intrinsics, cam2world))
     b, v, h, w = depth.shape
     world2cam = torch.linalg.inv(cam2world)  # [B,V,4,4]
@@ -69,8 +62,42 @@ def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.0
     inside = (z > 1e-3) & (u >= 0) & (u < w) & (r >= 0) & (r < h)
     flat = (r.clamp(0, h - 1) * w + u.clamp(0, w - 1))
     observed = depth.reshape(b, v, -1).gather(2, flat)
+    return (inside, z, observed, flat) if pixels else (inside, z, observed)
+
+
+def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.03) -> torch.Tensor:
+    """Which memory Gaussians an observation could have seen: projected inside some view, in front
+    of the camera, and not behind the observed surface (depth + margin).
+
+    mean [B,N,3] metres world; valid [B,N]; depth [B,V,H,W] metres; intrinsics [B,V,3,3];
+    cam2world [B,V,4,4] (OpenCV) -> [B,N] bool.
+
+    Depth 0 or inf is "no hit" (nothing occludes the Gaussian there: visible); NaN is "unknown"
+    (the pixel saw nothing that can be trusted: not visible, so existence is left alone).
+    Float64 cameras or depth are cast to ``mean``'s dtype.
+    """
+    inside, z, observed = _project(mean, depth, intrinsics, cam2world)
     in_front = (observed <= 0) | (z <= observed + margin)  # no hit: nothing occludes it
     return (inside & in_front & ~torch.isnan(observed)).any(1) & valid
+
+
+def contradicted_slots(mean, color, valid, depth, rgb, intrinsics, cam2world, margin: float = 0.015,
+                       colour_tol: float = 0.2) -> torch.Tensor:
+    """Which memory Gaussians some view contradicts: it sees through them (the surface observed at
+    their pixel lies more than ``margin`` behind them, or nothing is hit: free-space carving, as
+    occupancy mappers do along each ray), or it sees a surface of another colour where they lie
+    (within ``margin``, rgb farther than ``colour_tol``: the cube lifted off the table leaves the
+    table there). A slot behind the observed surface (the cube under a lid) is not contradicted;
+    NaN depth contradicts nothing.
+
+    mean [B,N,3] metres world; color [B,N,3] in [0,1]; valid [B,N]; depth [B,V,H,W] metres; rgb
+    [B,V,H,W,3] uint8; intrinsics [B,V,3,3]; cam2world [B,V,4,4] (OpenCV) -> [B,N] bool."""
+    inside, z, observed, flat = _project(mean, depth, intrinsics, cam2world, pixels=True)
+    b, v = depth.shape[:2]
+    seen = rgb.reshape(b, v, -1, 3).gather(2, flat.unsqueeze(-1).expand(-1, -1, -1, 3)).to(color.dtype) / 255.0
+    beyond = (observed <= 0) | torch.isinf(observed) | (observed > z + margin)
+    recoloured = ((observed - z).abs() <= margin) & ((seen - color.unsqueeze(1)).norm(dim=-1) > colour_tol)
+    return (inside & (beyond | recoloured) & ~torch.isnan(observed)).any(1) & valid
 
 
 class MemoryWriter(nn.Module):
@@ -80,6 +107,7 @@ class MemoryWriter(nn.Module):
         super().__init__()
         check_choice("memory.eta_mode", mem.eta_mode)
         check_choice("memory.displacement", mem.displacement)
+        check_choice("memory.write_rule", mem.write_rule)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -128,11 +156,14 @@ class MemoryWriter(nn.Module):
         obs_centroid [B,N_o,3]; live: [B] TensorDict of the M live Gaussians (``group`` [B,M]);
         time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged;
         also forced False where obs_mask holds no token);
-        visible: optional [B,N] (visibility-aware existence).
+        visible: optional [B,N] (visibility-aware existence; with ``write_rule="geometric"`` the slots
+        a view contradicts instead, :func:`contradicted_slots`).
         Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B] and
         displacement [B,N,3] metres: the step d_k each slot would take at eta = 1, the proposal that
         ``losses.proposal_loss`` scores).
         """
+        if self.mem.write_rule == "geometric":
+            return self.geometric_write(memory, live, obs_mask, t, subtask, write, visible)
         valid = memory.get("valid")
         n_live = valid.sum(-1, keepdim=True).clamp(min=1).float()
         w = ops.match_evidence(match)
@@ -163,6 +194,11 @@ class MemoryWriter(nn.Module):
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
+        return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
+
+    @staticmethod
+    def _commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned):
+        """(the memory after the write where ``write`` holds, else unchanged; the stats dict)."""
         write = write & obs_mask.any(-1)  # a blank frame is no evidence (module docstring)
         out = ops.where_batch(write, updated, memory)
         zero = torch.zeros_like(inserted)
@@ -174,6 +210,39 @@ class MemoryWriter(nn.Module):
             pruned=torch.where(write, pruned, zero),
         )
         return out, stats
+
+    def geometric_write(self, memory, live, obs_mask, t, subtask, write, seen_through):
+        """``MemoryConfig.write_rule="geometric"``: a mapping baseline with nothing learned. Slots some
+        view contradicts (``seen_through`` [B,N], :func:`contradicted_slots`) lose existence by the
+        factor ``carve_decay`` and are pruned below theta_e; then the live Gaussians the memory lacks
+        (``ops.novel_live``) are inserted. No slot moves (eta = 0): a moved body is re-inserted where it
+        is seen and its old copy fades once the cameras see through it, while a body hidden behind an
+        observed surface keeps its copy. p_new [B,N_o] is the share of each token's Gaussians inserted."""
+        mem = self.mem
+        if seen_through is None:
+            raise ValueError("MemoryConfig.write_rule='geometric' needs the views (GaussianMemory passes the contradicted slots)")
+        existence = memory.get("existence")
+        carved = memory.clone(False)
+        carved.set("existence", torch.where(seen_through, existence * mem.carve_decay, existence))
+        carved, pruned = ops.prune(carved, mem.existence_threshold)
+        group = live.get("group")
+        candidate = live.get("valid") & (group >= 0)
+        novel = ops.novel_live(live.get("mean"), live.get("color"), candidate, carved, mem.novelty_radius, mem.novelty_colour)
+        new = live.select("mean", "log_scale", "quat", "opacity", "color", "feature").clone(False)
+        new.set("object_id", group)
+        new.set("mask", novel)
+        new.set("existence", torch.full_like(existence[..., :1].expand_as(group), mem.init_existence, dtype=existence.dtype))
+        if ("label", "body_id") in live.keys(True):
+            new.set("label", live.get("label"))
+        updated, inserted = ops.insert(carved, new, t, subtask, init_existence=mem.init_existence)
+        n_o = obs_mask.shape[-1]
+        tokens = group.clamp(min=0)
+        share = torch.zeros(group.shape[0], n_o, device=group.device).scatter_add_(1, tokens, novel.float())
+        size = torch.zeros_like(share).scatter_add_(1, tokens, candidate.float())
+        p_new = share / size.clamp(min=1) * obs_mask
+        eta = torch.zeros_like(existence)
+        disp = torch.zeros_like(memory.get("mean"))
+        return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
 
     def insert_live(self, memory, live, p_new, t, subtask):
         """Insert live Gaussians of tokens with p_new > 0.5 (straight-through existence)."""

@@ -313,6 +313,42 @@ def test_one_real_demo_step_through_the_replay(tmp_path):
 
 
 @pytest.mark.sim
+def test_geometric_memory_keeps_the_hidden_cube_where_it_rests(tmp_path):
+    """A whole expert episode of GM-HiddenBin-v1 (2 sub-tasks) recorded on the real simulator, replayed
+    through the geometric write rule (nothing trained): at every step the lids hide the cube, the memory
+    holds Gaussians of it within 2 cm of its faces where it lies in its bin and none nearer to the other
+    bin, and the memory stays under its capacity."""
+    from gm_rl.data import DemoDataset, collect_demos
+    from gm_rl.memory_analysis import body_names
+    from gm_rl.envs import make_env
+    from gm_rl.policy import make_policy
+
+    collect_demos(tmp_path / "demos", "GM-HiddenBin-v1", 1, num_subtasks=2, image_size=64, workers=0, seed=3, progress=False)
+    ep = DemoDataset(tmp_path / "demos").episode(0)
+    env = make_env("GM-HiddenBin-v1", cameras="none", num_subtasks=2)
+    cube = body_names(env).index("cube")
+    env.close()
+    cfg = get_config("tiny").replace(**{"memory.capacity": 4096, "encoder.live_gaussians": 512, "memory.write_rule": "geometric"})
+    torch.manual_seed(0)
+    rec = ma.replay_episode(ma.MemoryStream(make_policy(cfg).eval(), seed=0), ep, render_steps=range(ep.shape[0]))
+    seen = (rec["pixels"][:, cube] > 0).long().cummax(0).values.bool()
+    hidden = (seen & (rec["pixels"][:, cube] == 0)).nonzero().reshape(-1).tolist()
+    assert len(hidden) >= 3, "the lids never hid the cube"
+    for t in hidden:
+        memory = rec["memories"][t]
+        mine = memory["valid"] & (memory["label", "body_id"] == cube + 1)
+        assert mine.any(), t
+        where = rec["object_pose"][t, cube, :3]
+        assert (memory["mean"][mine] - where).norm(dim=-1).min() < 0.035 + 0.02, t  # on the 4 cm cube's faces
+        # copies left along the carry may linger where the arm still hides them, but none lies over the other bin
+        bins = ep["privileged", "bin_pose"][t, :, :2]
+        holder = int(ep["privileged", "cube_bin"][t])
+        xy = memory["mean"][mine][:, :2]
+        assert ((xy - bins[holder]).norm(dim=-1) < (xy - bins[1 - holder]).norm(dim=-1)).all(), t
+    assert int(rec["size"].max()) < cfg.memory.capacity
+
+
+@pytest.mark.sim
 @pytest.mark.slow
 def test_short_real_episode_through_evaluate_with_the_recorder():
     """A 4-step GM-HiddenBin-v1 episode on the CPU simulator with an untrained policy: the recorder

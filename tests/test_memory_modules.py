@@ -269,3 +269,63 @@ def test_tcp_relative_memory_needs_the_tcp_pose(parts):
     obs.get("obs").del_("proprio")
     with pytest.raises(ValueError, match="tcp_relative"):
         run(modules, obs, empty_memory(cfg.memory.spec(), 1), 0, cfg)
+
+
+def test_contradicted_slots_see_through_or_another_colour_but_not_behind():
+    from gm_rl.modules.memory_writer import contradicted_slots
+    from scenes import down_camera
+
+    k, c2w = down_camera(8, 8)
+    # one slot per quadrant, 0.9 m from the camera; the table at 1 m is grey, one quadrant holds a red box top at 0.9 m
+    mean = torch.tensor([[[-0.6, 0.6, 0.1], [0.6, 0.6, 0.1], [-0.6, -0.6, 0.1], [0.6, -0.6, 0.1], [0.6, -0.6, -0.2]]])
+    color = torch.tensor([[[0.86, 0.12, 0.12]] * 4 + [[0.5, 0.5, 0.5]]])
+    depth = torch.ones(1, 1, 8, 8)
+    rgb = torch.full((1, 1, 8, 8, 3), 128, dtype=torch.uint8)
+    depth[..., :4, :4] = float("nan")  # (-x, +y): unknown
+    depth[..., 4:, 4:] = 0.9  # (+x, -y): a surface where the slots lie...
+    rgb[..., 4:, 4:, :] = torch.tensor([220, 30, 30], dtype=torch.uint8)  # ...red, as the slot there
+    depth[..., 4:, :4] = 0.5  # (-x, -y): something nearer hides the slot
+    valid = torch.ones(1, 5, dtype=torch.bool)
+    out = contradicted_slots(mean, color, valid, depth, rgb, k[None, None], c2w[None, None], margin=0.015, colour_tol=0.2)
+    # NaN: nothing; (+x, +y): the table 10 cm behind it, seen through; hidden; red on red: kept;
+    # the grey slot 1.2 m away, below the red surface: hidden behind it
+    assert out.tolist() == [[False, True, False, False, False]]
+    rgb[..., 4:, 4:, :] = 128  # the surface where the red slot lies is grey now: recoloured
+    out = contradicted_slots(mean, color, valid, depth, rgb, k[None, None], c2w[None, None], margin=0.015, colour_tol=0.2)
+    assert out.tolist() == [[False, True, False, True, False]]
+    assert not contradicted_slots(mean, color, torch.zeros_like(valid), depth, rgb, k[None, None], c2w[None, None]).any()
+
+
+def test_geometric_write_inserts_only_what_is_new_and_keeps_a_hidden_box():
+    """``memory.write_rule="geometric"``: no learned write. A static scene stops being inserted once
+    held; a box lifted away is carved (the table is seen where it was); a box covered by a taller one
+    keeps its Gaussians, since the cover is in front of them."""
+    torch.manual_seed(0)
+    # a pixel of these 32 x 32 views spans 6 cm of table: novelty looks 2.5 pixels around
+    cfg = small_config(**{"memory.write_rule": "geometric", "memory.capacity": 1024, "encoder.live_gaussians": 256,
+                          "memory.novelty_radius": 0.15})
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(0)
+    modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+    small = ((0.0, 0.0, 0.05, 0.05),)
+    memory = empty_memory(cfg.memory.spec(), 1)
+    inserted = []
+    for t in range(6):
+        td = run(modules, scene(boxes=small), memory, t, cfg)
+        memory = td["next", "memory"]
+        inserted.append(int(td["uma", "inserted"]))
+        assert (td["uma", "eta"] == 0).all()
+    assert inserted[0] == 256 and inserted[-1] < 0.2 * inserted[0]  # the scene is held: little is new
+    red = memory["valid"] & (memory["color"][..., 1] < 0.3)
+    assert red.any() and (memory["mean"][red][:, 2] - 0.05).abs().max() < 0.021
+    # covered by a tall wide box: the small box's Gaussians lie behind the observed surface and stay
+    hidden = memory
+    for t in range(6, 10):
+        hidden = run(modules, scene(boxes=((0.0, 0.0, 0.3, 0.12),), colors=((30, 30, 220),)), hidden, t, cfg)["next", "memory"]
+    kept = hidden["valid"] & (hidden["color"][..., 1] < 0.3) & (hidden["color"][..., 0] > 0.6)
+    assert kept.sum() == red.sum()
+    # lifted away: the grey table is seen where it was, and its Gaussians are pruned within 2 writes
+    gone = memory
+    for t in range(6, 8):
+        gone = run(modules, scene(boxes=()), gone, t, cfg)["next", "memory"]
+    assert not (gone["valid"] & (gone["color"][..., 1] < 0.3)).any()

@@ -488,3 +488,20 @@ def test_surface_displacement_is_zero_on_free_slots_and_without_a_match():
     mem.requires_grad_(True)  # the memory means carry the gradient (L_update reaches them through d)
     surface_displacement(a, live, token, mem, group).sum().backward()
     assert mem.grad is not None and mem.grad.abs().sum() > 0
+
+
+def test_novel_live_needs_a_near_memory_gaussian_of_the_same_colour():
+    from gm_rl.memory import novel_live
+
+    memory = empty_memory(MemorySpec(capacity=4, feature_dim=2), 1)
+    memory["mean"][0, :2] = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    memory["color"][0, :2] = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    memory["valid"][0, :2] = True
+    live = torch.tensor([[[0.01, 0.0, 0.0], [0.01, 0.0, 0.0], [0.5, 0.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    colour = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.9], [0.0, 0.0, 1.0]]])
+    ok = torch.tensor([[True, True, True, True, False]])
+    out = novel_live(live, colour, ok, memory, radius=0.02, colour_tol=0.2)
+    # held; same place, other colour; too far; held; not a candidate
+    assert out.tolist() == [[False, True, True, False, False]]
+    memory["valid"][0, 0] = False  # a free slot covers nothing
+    assert novel_live(live, colour, ok, memory, radius=0.02, colour_tol=0.2).tolist() == [[True, True, True, False, False]]

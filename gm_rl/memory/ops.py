@@ -355,6 +355,20 @@ def insert(
 # --------------------------------------------------------------------------------------------
 
 
+def novel_live(live_mean: torch.Tensor, live_color: torch.Tensor, live_ok: torch.Tensor, memory: TensorDictBase,
+               radius: float, colour_tol: float) -> torch.Tensor:
+    """Which live Gaussians the memory lacks: no valid memory Gaussian within ``radius`` metres whose
+    rgb is within ``colour_tol`` (the geometric write rule's insertion; a mapping system's novelty test).
+
+    live_mean [B,M,3] metres world; live_color [B,M,3] in [0,1]; live_ok [B,M] bool (candidates) ->
+    [B,M] bool. Colour keeps a cube set down on the table new where it lies on the table's copy."""
+    mem_mean, mem_color, valid = memory.get("mean"), memory.get("color"), memory.get("valid")
+    near = torch.cdist(live_mean.to(mem_mean.dtype), mem_mean) < radius  # [B,M,N]
+    alike = torch.cdist(live_color.to(mem_color.dtype), mem_color) < colour_tol
+    covered = (near & alike & valid.unsqueeze(1)).any(-1)
+    return live_ok & ~covered
+
+
 def match_evidence(a_match: torch.Tensor) -> torch.Tensor:
     """Evidence w_k = sum_j A^match_jk (paper stage 4 (i)).
 
