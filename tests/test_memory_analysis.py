@@ -346,6 +346,15 @@ def test_geometric_memory_keeps_the_hidden_cube_where_it_rests(tmp_path):
         xy = memory["mean"][mine][:, :2]
         assert ((xy - bins[holder]).norm(dim=-1) < (xy - bins[1 - holder]).norm(dim=-1)).all(), t
     assert int(rec["size"].max()) < cfg.memory.capacity
+    # recipes/memory_cue_probe.py reads it under the right lid at every touch step
+    import importlib.util
+    from pathlib import Path
+    spec = importlib.util.spec_from_file_location("memory_cue_probe", Path(__file__).parent.parent / "recipes" / "memory_cue_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    out = probe.main([str(tmp_path / "demos"), "--episodes", "1", "--sharpness", "20",
+                      "--set", "memory.write_rule=geometric", "--set", "memory.capacity=4096"])
+    assert out["total"] >= 3 and out["right"] == out["total"]
 
 
 @pytest.mark.sim
