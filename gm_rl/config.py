@@ -18,6 +18,9 @@ decoupled read/write (separate match + Q-Former)        ``uma.readout=decoupled`
 2D token memory instead of 3D Gaussians (MemoryVLA)     ``policy.memory_type=token2d`` (+ ``memory.token_consolidation=merge``)
 2 views / memory capacity                               recipe ``--cameras two_view`` / ``memory.capacity=N``
 =====================================================  ==============================================
+
+Beyond the table: ``memory.write_rule=geometric`` writes the memory with nothing learned (a mapping
+reference for the learned write streams; ``MemoryWriter.geometric_write``).
 """
 from __future__ import annotations
 
@@ -51,7 +54,7 @@ class MemoryConfig:
     #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
     write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
-    #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots the cameras see through
+    #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured
     novelty_radius: float = 0.03  # metres, geometric: a live Gaussian is new without a memory one this close...
     novelty_colour: float = 0.2  # ...whose rgb is within this distance
     carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of

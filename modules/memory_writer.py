@@ -30,6 +30,11 @@ max_k A_jk scaled by the live count (``"max"``). The evidence-only gate reads th
 size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
+Also beyond the paper, ``MemoryConfig.write_rule="geometric"`` replaces (i)-(v) with a write that has
+nothing learned, as a reference for the learned ones (``MemoryWriter.geometric_write``): insert the
+live Gaussians the memory lacks (``ops.novel_live``), fade the slots a view sees through or sees in
+another colour (:func:`contradicted_slots`: free-space carving as in occupancy mapping), move nothing.
+
 An observation without any object token (every pixel no-hit: all depth NaN/0/inf) carries no
 evidence, so the write is skipped for that batch element (memory unchanged, inserted = pruned =
 0); the paper's update would read w = 0 as "everything vanished" and prune the whole memory
@@ -211,19 +216,19 @@ class MemoryWriter(nn.Module):
         )
         return out, stats
 
-    def geometric_write(self, memory, live, obs_mask, t, subtask, write, seen_through):
+    def geometric_write(self, memory, live, obs_mask, t, subtask, write, contradicted):
         """``MemoryConfig.write_rule="geometric"``: a mapping baseline with nothing learned. Slots some
-        view contradicts (``seen_through`` [B,N], :func:`contradicted_slots`) lose existence by the
+        view contradicts (``contradicted`` [B,N], :func:`contradicted_slots`) lose existence by the
         factor ``carve_decay`` and are pruned below theta_e; then the live Gaussians the memory lacks
         (``ops.novel_live``) are inserted. No slot moves (eta = 0): a moved body is re-inserted where it
         is seen and its old copy fades once the cameras see through it, while a body hidden behind an
         observed surface keeps its copy. p_new [B,N_o] is the share of each token's Gaussians inserted."""
         mem = self.mem
-        if seen_through is None:
+        if contradicted is None:
             raise ValueError("MemoryConfig.write_rule='geometric' needs the views (GaussianMemory passes the contradicted slots)")
         existence = memory.get("existence")
         carved = memory.clone(False)
-        carved.set("existence", torch.where(seen_through, existence * mem.carve_decay, existence))
+        carved.set("existence", torch.where(contradicted, existence * mem.carve_decay, existence))
         carved, pruned = ops.prune(carved, mem.existence_threshold)
         group = live.get("group")
         candidate = live.get("valid") & (group >= 0)
@@ -231,7 +236,7 @@ class MemoryWriter(nn.Module):
         new = live.select("mean", "log_scale", "quat", "opacity", "color", "feature").clone(False)
         new.set("object_id", group)
         new.set("mask", novel)
-        new.set("existence", torch.full_like(existence[..., :1].expand_as(group), mem.init_existence, dtype=existence.dtype))
+        new.set("existence", torch.full(group.shape, mem.init_existence, dtype=existence.dtype, device=existence.device))
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         updated, inserted = ops.insert(carved, new, t, subtask, init_existence=mem.init_existence)
