@@ -45,7 +45,7 @@ per reset ``options={"num_subtasks": k}``):
 - ``touch_lid``: the TCP inside the correct lid's footprint and at most 2.5 cm above its top
   surface; the same on the other lid is a failure (the episode terminates). Neither counts before
   the lids have closed; until then the privileged goal hovers ``TOUCH_WAIT_HEIGHT`` above where the
-  lid will be.
+  lid will be (the target pose is the lid's own, where it rests).
 The episode succeeds when the last sub-task completes.
 """
 from __future__ import annotations
@@ -390,8 +390,8 @@ class HiddenBinEnv(GMTaskEnv):
                         placed[i] = True
             else:
                 b = st.args["bin"]
-                pose[i] = lids[i, b] if self.lids_closed[i] else self._closed_lid_pose(i, b)
-                goal[i] = pose[i, :3]
+                pose[i] = lids[i, b]
+                goal[i] = lids[i, b, :3] if self.lids_closed[i] else self._closed_lid_pose(i, b)[:3]
                 goal[i, 2] += LID_HALF_THICK + 0.008 + (0.0 if self.lids_closed[i] else TOUCH_WAIT_HEIGHT)
         return kind, pose, goal, grasped, placed, wrong, speed
 
