@@ -105,6 +105,8 @@ def test_lids_close_a_few_steps_after_put_in_bin(cached_env):
     goal = td["privileged", "goal_pos"][0]
     assert torch.allclose(goal[:2], u.bin_xy[0, holder], atol=1e-5)
     assert abs(float(goal[2]) - (LID_TOP + 0.008 + TOUCH_WAIT_HEIGHT)) < 1e-5
+    # the target is the lid itself, where it still rests behind its bin
+    torch.testing.assert_close(td["privileged", "target_pose"][0], td["privileged", "lid_pose"][0, holder])
     for step in range(LID_CLOSE_DELAY):
         assert not td["privileged", "lids_closed"].any(), step
         td = env.step(expert(td))["next"]
