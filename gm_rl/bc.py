@@ -42,8 +42,8 @@ from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
 from gm_rl.modules.gaussian_tokens import pool_objects
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.proprio_encoder import ProprioEncoder
-from gm_rl.modules.target_head import (TargetHead, TargetPointer, goal_slot, looks_apart, pointer_loss, target_offsets,
-                                      target_slot)
+from gm_rl.modules.target_head import (TargetHead, TargetPointer, goal_slot, looks_apart, named_colour, pointer_loss,
+                                      target_offsets, target_slot)
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
@@ -80,11 +80,13 @@ def action_chunks(actions: torch.Tensor, horizon: int):
 
 @torch.no_grad()
 def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text: TextEncoder, horizon: int,
-                  chunk: int = 32, keep=()):
+                  chunk: int = 32, keep=(), cube_colours: dict | None = None):
     """What training reads of one decoded demo episode [T]: frozen-encoder outputs, labels, text
     embeddings, action chunks, and the body-motion masks of the memory losses. ``encoder=None`` (a
     policy without Gaussians, ``policy.memory_type="token2d"``): observations only, no encoder outputs.
-    ``keep``: more keys of the episode copied as they are (e.g. a scripted expert's privileged inputs)."""
+    ``keep``: more keys of the episode copied as they are (e.g. a scripted expert's privileged inputs).
+    ``cube_colours``: the task's {colour name: rgb} (``GMTaskEnv.cube_colours``): the label of the
+    pointer's memory cue colour, ``named_colour`` [T,3] and ``named_colour_mask`` [T] (``target_head.named_colour``)."""
     labeler = GaussianLabeler()
     parts = []
     if encoder is None:
@@ -95,7 +97,12 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
         labeler(encoder(td))
         parts.append(td.exclude(("obs", "segmentation"), ("privileged", "segmentation")))
     out = torch.cat(parts)
-    out.set(("task", "text_embedding"), text.embed(_strings(episode.get(("task", "instruction")))))
+    instructions = _strings(episode.get(("task", "instruction")))
+    out.set(("task", "text_embedding"), text.embed(instructions))
+    if cube_colours:
+        rgb, has = named_colour(instructions, cube_colours)
+        out.set("named_colour", rgb)
+        out.set("named_colour_mask", has)
     for key in [*TASK_KEEP, *keep]:
         out.set(key, episode.get(key))
     if all(k in episode.keys(True, True) for k in TARGET_KEYS):
@@ -253,9 +260,15 @@ class SequenceBC:
                 goal = goal.reshape(-1)
                 apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal)
                 looks_goal = torch.where(apart, goal, torch.full_like(goal, -1))
-            return pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
-                                td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
-                                goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout)
+            num, den = pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
+                                    td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
+                                    goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout)
+            if p.lambda_goal_memory_colour > 0 and "named_colour" in td.keys():
+                # the memory cue's colour on the named cube's palette colour (target_head.named_colour)
+                err = (td.get(("policy", "goal_memory_colour")) - td.get("named_colour").to(num.dtype)).pow(2).sum(-1)
+                has = td.get("named_colour_mask").reshape(-1) & mask.reshape(-1)
+                num = num + p.lambda_goal_memory_colour * (err.reshape(-1) * has).sum()
+            return num, den
         return TargetHead.loss(td.get(("policy", "target_offset")), td.get("target_offset"), mask, parts=True)
 
     def _prior_parts(self, td: TensorDictBase, prior, mask: torch.Tensor):
@@ -483,6 +496,16 @@ def fit_normalizers(policy, episodes: list) -> None:
             module.set_text_statistics(torch.cat([e.get(("task", "text_embedding")) for e in episodes]))
 
 
+def task_cube_colours(env_id) -> dict:
+    """The registered task ``env_id``'s ``cube_colours`` ({} for another env or none)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import gm_rl.envs  # noqa: F401  (registers the GM- tasks)
+
+    task = REGISTERED_ENVS[env_id].cls if env_id in REGISTERED_ENVS else None
+    return dict(getattr(task, "cube_colours", {}) or {})
+
+
 def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False,
                   expert_inputs: bool = False) -> list:
     """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i].
@@ -502,5 +525,6 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
         episode = dataset.episode(i)
         if relabel:
             relabel_actions(episode, expert)
-        out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon, keep=keep))
+        out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon, keep=keep,
+                                 cube_colours=task_cube_colours(dataset.metas[i].get("env_id"))))
     return out

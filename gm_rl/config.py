@@ -134,6 +134,8 @@ class PolicyConfig:
     pointer_goal_dropout_aux: bool = False  # with the dropout and the goal label: the looks-only goal only feeds an auxiliary CE weighted by it (where target_head.looks_apart), all samples act on the full goal
     pointer_goal_colour: bool = False  # the goal logits also match each token's colour to one predicted from the instruction (TargetPointer)
     pointer_goal_memory: bool = False  # with pointer_goal_colour: the goal logits also see whether the memory under each token holds a colour predicted from the instruction (TargetPointer)
+    pointer_goal_memory_sharpness: float = 5.0  # memory_colour_cue's colour sharpness (per squared rgb distance); 20 keeps the lids' own grey out of the cube's cue
+    lambda_goal_memory_colour: float = 0.0  # beyond the paper: MSE of the cue's colour on the palette colour of the cube the instruction names (target_head.named_colour)
     completion_cues: bool = False  # beyond the paper: the completion head also reads the pointer's offsets, fingers, instruction, tau (CompletionHead)
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)

@@ -125,6 +125,9 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     if p.pointer_goal_dropout_aux and not p.pointer_goal_label:
         raise ValueError("PolicyConfig.pointer_goal_dropout_aux=True trains the looks-only goal on the goal labels: "
                          "set pointer_goal_label=True too")
+    if p.lambda_goal_memory_colour > 0 and not (pointer and p.pointer_goal_memory):
+        raise ValueError("PolicyConfig.lambda_goal_memory_colour > 0 trains the colour of the pointer's memory cue: "
+                         "set pointer_goal_memory=True (with target_head='pointer')")
     if p.completion_cues and not pointer:
         raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer', "
                          f"lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, {p.lambda_target}, {p.memory_type!r})")
@@ -133,7 +136,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
                         relation=p.pointer_relation, goal_looks=p.pointer_goal_looks, hard=p.pointer_hard, hue=p.pointer_hue,
                         goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour,
-                        goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory)] if pointer else []) + [
+                        goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory,
+                        goal_memory_sharpness=p.pointer_goal_memory_sharpness)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

@@ -19,6 +19,8 @@ backbone. Neither reads a privileged key.
 """
 from __future__ import annotations
 
+import re
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -130,6 +132,26 @@ def memory_colour_cue(mem_mean: torch.Tensor, mem_colour: torch.Tensor, mem_weig
     match = (-sharpness * (mem_colour - want[:, None]).pow(2).sum(-1)).exp() * mem_weight  # [B,N]
     p = (-d_xy / (2 * radius ** 2)).exp() * below * match[:, None]  # [B,N_o,N]
     return 1 - torch.log1p(-p.clamp(max=1 - 1e-4)).sum(-1).exp()
+
+
+def named_colour(instructions, colours: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The colour of the cube each instruction names: the label of ``TargetPointer``'s memory cue colour.
+
+    instructions: T strings; colours: {colour name: (r, g, b)} the task paints its cubes in (a task
+    class's ``cube_colours``) -> rgb [T,3] and has [T] bool (False where no "<name> cube" of
+    ``colours`` is named, rgb 0 there). The first "<word> cube" whose word is a colour name counts:
+    "touch the lid of the bin that holds the red cube" -> red. Why a label from the words: a hidden
+    cube's Gaussians survive only in the memory, so the colour to look for there must come from the
+    instruction, and the goal's cross-entropy teaches it only in sequence mode, slowly (session 16:
+    learnt from zero, it stayed off the palette)."""
+    rgb = torch.zeros(len(instructions), 3)
+    has = torch.zeros(len(instructions), dtype=torch.bool)
+    for t, text in enumerate(instructions):
+        for word in re.findall(r"(\w+) cube\b", str(text)):
+            if word in colours:
+                rgb[t], has[t] = torch.tensor(colours[word][:3], dtype=torch.float32), True
+                break
+    return rgb, has
 
 
 def hue_features(colour: torch.Tensor) -> torch.Tensor:
@@ -263,6 +285,10 @@ class TargetPointer(TensorDictModuleBase):
     mode. With an empty memory (single steps, ``policy.memory=False``) the cue is 0 everywhere.
     Measured (session 15): trained alone in sequence mode, it switched itself off (its colour left the
     rgb range). The policy's memory had not kept the hidden cube: nothing was there to match.
+    ``goal_memory_sharpness`` (``PolicyConfig.pointer_goal_memory_sharpness``) is the cue's colour
+    sharpness. The cue's colour is written to ``("policy","goal_memory_colour")`` [B,3], so that it can be
+    taught the named cube's palette colour (``named_colour``, ``PolicyConfig.lambda_goal_memory_colour``)
+    on single steps, where the memory is empty and the goal's cross-entropy gives it no gradient.
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
@@ -276,7 +302,7 @@ class TargetPointer(TensorDictModuleBase):
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
                  goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
-                 goal_memory: bool = False):
+                 goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS):
         super().__init__()
         if goal_memory and not goal_colour:
             raise ValueError("TargetPointer(goal_memory=True) reads the instruction standardised by goal_colour's statistics: "
@@ -289,13 +315,17 @@ class TargetPointer(TensorDictModuleBase):
         if goal_dropout_aux and not goal_token_dropout:
             raise ValueError("TargetPointer(goal_dropout_aux=True) weighs its auxiliary loss by goal_token_dropout, "
                              "which is 0 (PolicyConfig.pointer_goal_token_dropout)")
+        if goal_memory_sharpness <= 0:
+            raise ValueError(f"TargetPointer: goal_memory_sharpness must be > 0, got {goal_memory_sharpness}")
         self.hard, self.goal_token_dropout, self.goal_dropout_aux = hard, goal_token_dropout, goal_dropout_aux
+        self.goal_memory_sharpness = goal_memory_sharpness
         if goal_dropout_aux:  # (written in training only)
             self.out_keys = list(self.out_keys) + [("policy", "goal_attention_looks")]
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         if goal_memory:
             self.in_keys += [("memory", "mean"), ("memory", "color"), ("memory", "existence"), ("memory", "valid")]
+            self.out_keys = list(self.out_keys) + [("policy", "goal_memory_colour")]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
         # objects by colour, and with position in its keys it memorised the training layouts instead
         self.appearance = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))
@@ -352,7 +382,8 @@ class TargetPointer(TensorDictModuleBase):
             want = self.goal_memory(standard)  # [B,4]: rgb, gate
             weight = tensordict.get(("memory", "existence")).to(tokens.dtype) * tensordict.get(("memory", "valid")).to(tokens.dtype)
             cue = memory_colour_cue(tensordict.get(("memory", "mean")).to(tokens.dtype), tensordict.get(("memory", "color")).to(tokens.dtype),
-                                    weight, centroid.to(tokens.dtype), want[:, :3])
+                                    weight, centroid.to(tokens.dtype), want[:, :3], sharpness=self.goal_memory_sharpness)
+            tensordict.set(("policy", "goal_memory_colour"), want[:, :3])
             looks_logits = looks_logits + want[:, 3:] * cue * MEMORY_CUE_SCALE
         token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5
         if self.training and self.goal_dropout_aux:  # (the constructor made sure goal_token_dropout > 0)

@@ -191,6 +191,42 @@ def test_goal_memory_cue_trains_only_where_the_memory_is_written(cfg):
     assert not torch.equal(head[-1].weight, before)  # in sequence mode the memory is written and the cue learns
 
 
+def test_goal_memory_colour_is_taught_the_named_cube_colour_on_single_steps(cfg):
+    from gm_rl.modules.target_head import TargetPointer, named_colour
+
+    colours = {"red": (0.85, 0.10, 0.10), "blue": (0.10, 0.25, 0.90)}
+    rgb, has = named_colour(["touch the lid of the bin that holds the red cube", "put the blue cube on the red marker",
+                             "push the red box", "put the big cube back"], colours)
+    assert has.tolist() == [True, True, False, False]
+    torch.testing.assert_close(rgb[1], torch.tensor([0.10, 0.25, 0.90]))
+    assert not rgb[2:].any()
+    with pytest.raises(ValueError, match="pointer_goal_memory"):
+        make_policy(cfg.replace(**{"policy.lambda_goal_memory_colour": 1.0}))
+    cfg = cfg.replace(**{"policy.pointer_goal_memory": True, "policy.pointer_goal_colour": True,
+                         "policy.lambda_goal_memory_colour": 1.0, "policy.pointer_goal_memory_sharpness": 20.0})
+    torch.manual_seed(0)
+    policy = make_policy(cfg)
+    pointer = find_module(policy, TargetPointer)
+    assert pointer.goal_memory_sharpness == 20.0
+    episode = synthetic_episode()
+    t = episode.shape[0]
+    episode.set(("task", "instruction"), NonTensorStack(*["touch the lid of the bin that holds the red cube"] * t))
+    episode.set(("privileged", "target_pose"), torch.tensor([0.1, 0.2, 0.02, 1, 0, 0, 0]).expand(t, 7))
+    episode.set(("privileged", "goal_pos"), torch.tensor([-0.4, 0.0, 0.9]).expand(t, 3))
+    encoder, text = find_module(policy, GaussianEncoder), find_module(policy, TextEncoder)
+    encoder.generator = torch.Generator().manual_seed(0)
+    cached = cache_episode(episode, encoder, text, cfg.policy.horizon, cube_colours=colours)
+    assert cached["named_colour_mask"].all() and torch.equal(cached["named_colour"][0], torch.tensor(colours["red"]))
+    # the memory is empty on single steps, so only the colour's MSE moves the cue's head: the target
+    # term falls by about |red|^2 = 0.74 (the colour starts at zero)
+    trainer = SequenceBC(policy, torch.optim.Adam(pointer.goal_memory.parameters(), lr=1e-2))
+    gen = torch.Generator().manual_seed(0)
+    first = trainer.single_step(sample_steps([cached], [0], 8, gen))["target"]
+    for _ in range(60):
+        last = trainer.single_step(sample_steps([cached], [0], 8, gen))["target"]
+    assert first - last > 0.6
+
+
 def test_replay_threads_the_memory_through_the_episode(cfg):
     torch.manual_seed(0)
     policy = make_policy(cfg)

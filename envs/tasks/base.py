@@ -63,6 +63,9 @@ class GMTaskEnv(BaseEnv):
     # Bumped whenever a change alters what an episode of a given seed asks for or records (layout,
     # plan, targets); datasets store it, so a resumed collection cannot mix two revisions.
     revision = 1
+    # {colour name: (r, g, b)} the task paints its cubes in, as its instructions name them
+    # (target_head.named_colour: the label of the pointer's memory cue colour); empty: none named
+    cube_colours: dict = {}
 
     def __init__(self, *args, robot_uids="panda", robot_init_qpos_noise=0.02, **kwargs):
         self.robot_init_qpos_noise = robot_init_qpos_noise

@@ -150,6 +150,7 @@ class HiddenBinEnv(GMTaskEnv):
     # 3: the lids close LID_CLOSE_DELAY steps after put_in_bin (2: in the same step);
     # 2: pick_place targets the twin nearer to the marker (1: an arbitrary one)
     revision = 3
+    cube_colours = PALETTE
 
     def __init__(self, *args, num_subtasks: int = 3, **kwargs):
         self.default_num_subtasks = self._check_num_subtasks(num_subtasks)

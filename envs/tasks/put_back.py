@@ -88,6 +88,7 @@ def sample_points(
 
 @register_env("GM-PutBack-v1", max_episode_steps=STEPS_PER_SUBTASK * MAX_SUBTASKS)
 class PutBackEnv(GMTaskEnv):
+    cube_colours = {name: rgba[:3] for name, rgba in PALETTE}
     cube_half_size = 0.02
     marker_half_sizes = (0.03, 0.03, 0.001)
     goal_thresh = 0.025

@@ -278,6 +278,7 @@ def make_plan(rng, xy: np.ndarray, colors: list[str], k: int, tries: int = 200) 
 @register_env("GM-Sequence-v1", max_episode_steps=STEPS_PER_SUBTASK * MAX_SUBTASKS)
 class SequenceEnv(GMTaskEnv):
     __doc__ = __doc__
+    cube_colours = COLORS
 
     def __init__(self, *args, num_subtasks: int = 3, **kwargs):
         self.default_num_subtasks = self._check_k(num_subtasks)
