@@ -137,7 +137,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                         relation=p.pointer_relation, goal_looks=p.pointer_goal_looks, hard=p.pointer_hard, hue=p.pointer_hue,
                         goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour,
                         goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory,
-                        goal_memory_sharpness=p.pointer_goal_memory_sharpness)] if pointer else []) + [
+                        goal_memory_sharpness=p.pointer_goal_memory_sharpness,
+                        goal_memory_colour_label=p.lambda_goal_memory_colour > 0)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

@@ -289,6 +289,9 @@ class TargetPointer(TensorDictModuleBase):
     sharpness. The cue's colour is written to ``("policy","goal_memory_colour")`` [B,3], so that it can be
     taught the named cube's palette colour (``named_colour``, ``PolicyConfig.lambda_goal_memory_colour``)
     on single steps, where the memory is empty and the goal's cross-entropy gives it no gradient.
+    ``goal_memory_colour_label=True`` (set where that label trains it) keeps the goal's loss off the colour:
+    it then trains the gate alone. Measured (session 17, sequence mode, the colour not kept off): the
+    loss drew purple to (0.39, 0.29, 0.38), the lids' grey, and cyan off the rgb range.
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
@@ -302,7 +305,8 @@ class TargetPointer(TensorDictModuleBase):
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
                  goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
-                 goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS):
+                 goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS,
+                 goal_memory_colour_label: bool = False):
         super().__init__()
         if goal_memory and not goal_colour:
             raise ValueError("TargetPointer(goal_memory=True) reads the instruction standardised by goal_colour's statistics: "
@@ -318,7 +322,7 @@ class TargetPointer(TensorDictModuleBase):
         if goal_memory_sharpness <= 0:
             raise ValueError(f"TargetPointer: goal_memory_sharpness must be > 0, got {goal_memory_sharpness}")
         self.hard, self.goal_token_dropout, self.goal_dropout_aux = hard, goal_token_dropout, goal_dropout_aux
-        self.goal_memory_sharpness = goal_memory_sharpness
+        self.goal_memory_sharpness, self.goal_memory_colour_label = goal_memory_sharpness, goal_memory_colour_label
         if goal_dropout_aux:  # (written in training only)
             self.out_keys = list(self.out_keys) + [("policy", "goal_attention_looks")]
         self.in_keys = [("uma", "q_obs"), ("objects", "centroid"), ("objects", "mask"), ("objects", "count"),
@@ -381,8 +385,10 @@ class TargetPointer(TensorDictModuleBase):
         if self.goal_memory is not None:
             want = self.goal_memory(standard)  # [B,4]: rgb, gate
             weight = tensordict.get(("memory", "existence")).to(tokens.dtype) * tensordict.get(("memory", "valid")).to(tokens.dtype)
+            # a colour taught by its label is not moved by the goal's loss (which, in session 17, drew purple to the lids' grey)
+            colour_wanted = want[:, :3].detach() if self.goal_memory_colour_label else want[:, :3]
             cue = memory_colour_cue(tensordict.get(("memory", "mean")).to(tokens.dtype), tensordict.get(("memory", "color")).to(tokens.dtype),
-                                    weight, centroid.to(tokens.dtype), want[:, :3], sharpness=self.goal_memory_sharpness)
+                                    weight, centroid.to(tokens.dtype), colour_wanted, sharpness=self.goal_memory_sharpness)
             tensordict.set(("policy", "goal_memory_colour"), want[:, :3])
             looks_logits = looks_logits + want[:, 3:] * cue * MEMORY_CUE_SCALE
         token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5

@@ -388,3 +388,18 @@ def test_goal_memory_learns_which_lid_hides_the_named_cube_and_starts_near_the_p
     _fit_goal(pointer, pointer.goal_memory, _hidden_cube_scenes)  # only the memory cue learns
     chosen = pointer(test.clone())["policy", "target_attention"][:, 1].argmax(-1)
     assert (chosen == goal).float().mean() > 0.9
+
+
+def test_goal_memory_colour_taught_by_its_label_gets_no_gradient_from_the_goal():
+    for labelled in (False, True):
+        torch.manual_seed(0)
+        pointer = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), goal_colour=True,
+                                goal_memory=True, goal_memory_colour_label=labelled)
+        with torch.no_grad():  # a colour already off zero, so that both outputs carry a gradient
+            pointer.goal_memory[-1].bias[:3] = 0.5
+        td, goal = _hidden_cube_scenes(64, torch.Generator().manual_seed(0))
+        att = pointer(td)["policy", "target_attention"][:, 1]
+        (-(att.gather(1, goal[:, None]) + 1e-6).log().mean()).backward()
+        grad = pointer.goal_memory[-1].bias.grad
+        assert grad[3].abs() > 0  # the gate learns from the goal either way
+        assert (grad[:3].abs().sum() == 0) == labelled
