@@ -290,7 +290,7 @@ class TargetPointer(TensorDictModuleBase):
     taught the named cube's palette colour (``named_colour``, ``PolicyConfig.lambda_goal_memory_colour``)
     on single steps, where the memory is empty and the goal's cross-entropy gives it no gradient.
     ``goal_memory_colour_label=True`` (set where that label trains it) keeps the goal's loss off the colour:
-    it then trains the gate alone. Measured (session 17, sequence mode, the colour not kept off): the
+    it then trains the gate alone, which has an MLP of its own (``goal_memory_gate``). Measured (session 17, sequence mode, the colour not kept off): the
     loss drew purple to (0.39, 0.29, 0.38), the lids' grey, and cyan off the rgb range.
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
@@ -351,6 +351,13 @@ class TargetPointer(TensorDictModuleBase):
         if goal_memory:
             with torch.no_grad():
                 self.goal_memory[-1].bias[3] = 0.01
+        # a colour taught by its label has a gate of its own: with one shared hidden layer, the goal's loss
+        # on the gate still moved the colour (session 17: blue to (0.48, 0.63, 1.08) in 20 iterations)
+        self.goal_memory_gate = _zero_mlp(text_dim + 2 * time_bands, 1, hidden=dim) if goal_memory and goal_memory_colour_label else None
+        if self.goal_memory_gate is not None:
+            self.goal_memory = _zero_mlp(text_dim + 2 * time_bands, 3, hidden=dim)
+            with torch.no_grad():
+                self.goal_memory_gate[-1].bias[0] = 0.01
         if goal_colour:  # the instruction embedding standardised over the training set (set_text_statistics)
             self.register_buffer("text_mean", torch.zeros(text_dim))
             self.register_buffer("text_std", torch.ones(text_dim))
@@ -383,14 +390,15 @@ class TargetPointer(TensorDictModuleBase):
             miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
             looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
         if self.goal_memory is not None:
-            want = self.goal_memory(standard)  # [B,4]: rgb, gate
+            want = self.goal_memory(standard)  # [B,4]: rgb, gate ([B,3] rgb with a gate of its own)
+            gate = self.goal_memory_gate(standard) if self.goal_memory_gate is not None else want[:, 3:]
             weight = tensordict.get(("memory", "existence")).to(tokens.dtype) * tensordict.get(("memory", "valid")).to(tokens.dtype)
             # a colour taught by its label is not moved by the goal's loss (which, in session 17, drew purple to the lids' grey)
             colour_wanted = want[:, :3].detach() if self.goal_memory_colour_label else want[:, :3]
             cue = memory_colour_cue(tensordict.get(("memory", "mean")).to(tokens.dtype), tensordict.get(("memory", "color")).to(tokens.dtype),
                                     weight, centroid.to(tokens.dtype), colour_wanted, sharpness=self.goal_memory_sharpness)
             tensordict.set(("policy", "goal_memory_colour"), want[:, :3])
-            looks_logits = looks_logits + want[:, 3:] * cue * MEMORY_CUE_SCALE
+            looks_logits = looks_logits + gate * cue * MEMORY_CUE_SCALE
         token_logits = (queries[:, 1:] * token_keys).sum(-1) / d ** 0.5
         if self.training and self.goal_dropout_aux:  # (the constructor made sure goal_token_dropout > 0)
             # the looks-only goal, for an auxiliary cross-entropy only: what acts stays the full choice
@@ -430,6 +438,11 @@ class TargetPointer(TensorDictModuleBase):
         if self.goal_colour is not None and prefix + "goal_colour.0.weight" in state_dict:
             state_dict.setdefault(prefix + "text_mean", torch.zeros_like(self.text_mean))
             state_dict.setdefault(prefix + "text_std", torch.ones_like(self.text_std))
+        # a cue with a gate of its own loads the colour rows of a cue whose colour and gate were one MLP's
+        if self.goal_memory_gate is not None and prefix + "goal_memory.2.weight" in state_dict:
+            for name in ("goal_memory.2.weight", "goal_memory.2.bias"):
+                if state_dict[prefix + name].shape[0] == 4:
+                    state_dict[prefix + name] = state_dict[prefix + name][:3]
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @staticmethod

@@ -400,6 +400,18 @@ def test_goal_memory_colour_taught_by_its_label_gets_no_gradient_from_the_goal()
         td, goal = _hidden_cube_scenes(64, torch.Generator().manual_seed(0))
         att = pointer(td)["policy", "target_attention"][:, 1]
         (-(att.gather(1, goal[:, None]) + 1e-6).log().mean()).backward()
-        grad = pointer.goal_memory[-1].bias.grad
-        assert grad[3].abs() > 0  # the gate learns from the goal either way
-        assert (grad[:3].abs().sum() == 0) == labelled
+        gate = pointer.goal_memory_gate[-1].bias.grad if labelled else pointer.goal_memory[-1].bias.grad[3:]
+        assert gate.abs().sum() > 0  # the gate learns from the goal either way
+        # labelled: a gate of its own, so no shared layer through which the goal's loss moves the colour
+        assert all(p.grad is None or not p.grad.any() for p in pointer.goal_memory.parameters()) == labelled
+
+
+def test_a_cue_with_its_own_gate_loads_the_colour_of_a_shared_cue():
+    shared = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True, goal_memory=True)
+    with torch.no_grad():
+        shared.goal_memory[-1].bias.copy_(torch.tensor([0.1, 0.2, 0.3, 0.4]))
+    own = TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True, goal_memory=True,
+                        goal_memory_colour_label=True)
+    missing, _ = own.load_state_dict(shared.state_dict(), strict=False)
+    assert [k for k in missing if not k.startswith("goal_memory_gate.")] == []
+    torch.testing.assert_close(own.goal_memory[-1].bias, torch.tensor([0.1, 0.2, 0.3]))
