@@ -290,8 +290,11 @@ class TargetPointer(TensorDictModuleBase):
     taught the named cube's palette colour (``named_colour``, ``PolicyConfig.lambda_goal_memory_colour``)
     on single steps, where the memory is empty and the goal's cross-entropy gives it no gradient.
     ``goal_memory_colour_label=True`` (set where that label trains it) keeps the goal's loss off the colour:
-    it then trains the gate alone, which has an MLP of its own (``goal_memory_gate``). Measured (session 17, sequence mode, the colour not kept off): the
-    loss drew purple to (0.39, 0.29, 0.38), the lids' grey, and cyan off the rgb range.
+    it then trains the gate alone, which has an MLP of its own (``goal_memory_gate``). Measured (session
+    17, sequence mode, the colour not kept off): the loss drew purple to (0.39, 0.29, 0.38), the lids'
+    grey, and cyan off the rgb range. With both switches the gate reached 2.9-3.8 on touch instructions
+    and about 0 on the others in 20 iterations, and the held-out touch goal was right on 97% of steps
+    with the geometric memory (76% with an empty one).
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
@@ -347,17 +350,14 @@ class TargetPointer(TensorDictModuleBase):
         self.goal_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_colour else None
         # goal_memory: the colour to look for in the memory under each token and its gate. The gate starts
         # just above zero (a loaded pointer's choices move by < 0.1 logit) so that both outputs get a gradient
-        self.goal_memory = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if goal_memory else None
+        # A colour taught by its label has a gate of its own: with one shared hidden layer, the goal's loss
+        # on the gate still moved the colour (session 17: blue to (0.48, 0.63, 1.08) in 20 iterations)
+        own_gate = goal_memory and goal_memory_colour_label
+        self.goal_memory = _zero_mlp(text_dim + 2 * time_bands, 3 if own_gate else 4, hidden=dim) if goal_memory else None
+        self.goal_memory_gate = _zero_mlp(text_dim + 2 * time_bands, 1, hidden=dim) if own_gate else None
         if goal_memory:
             with torch.no_grad():
-                self.goal_memory[-1].bias[3] = 0.01
-        # a colour taught by its label has a gate of its own: with one shared hidden layer, the goal's loss
-        # on the gate still moved the colour (session 17: blue to (0.48, 0.63, 1.08) in 20 iterations)
-        self.goal_memory_gate = _zero_mlp(text_dim + 2 * time_bands, 1, hidden=dim) if goal_memory and goal_memory_colour_label else None
-        if self.goal_memory_gate is not None:
-            self.goal_memory = _zero_mlp(text_dim + 2 * time_bands, 3, hidden=dim)
-            with torch.no_grad():
-                self.goal_memory_gate[-1].bias[0] = 0.01
+                (self.goal_memory_gate if own_gate else self.goal_memory)[-1].bias[-1] = 0.01
         if goal_colour:  # the instruction embedding standardised over the training set (set_text_statistics)
             self.register_buffer("text_mean", torch.zeros(text_dim))
             self.register_buffer("text_std", torch.ones(text_dim))

@@ -220,10 +220,10 @@ def test_goal_memory_colour_is_taught_the_named_cube_colour_on_single_steps(cfg)
     # the memory is empty on single steps, so only the colour's MSE moves the cue's head: the target
     # term falls by about |red|^2 = 0.74 (the colour starts at zero)
     trainer = SequenceBC(policy, torch.optim.Adam(pointer.goal_memory.parameters(), lr=1e-2))
-    gen = torch.Generator().manual_seed(0)
-    first = trainer.single_step(sample_steps([cached], [0], 8, gen))["target"]
+    batch = sample_steps([cached], [0], 8, torch.Generator().manual_seed(0))
+    first = trainer.single_step(batch.clone())["target"]
     for _ in range(60):
-        last = trainer.single_step(sample_steps([cached], [0], 8, gen))["target"]
+        last = trainer.single_step(batch.clone())["target"]
     assert first - last > 0.6
 
 

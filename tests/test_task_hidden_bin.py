@@ -7,7 +7,8 @@ from torchrl.envs.utils import check_env_specs
 
 from gm_rl.envs import make_expert
 from gm_rl.envs.experts import primitives as P
-from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_CLOSE_DELAY, LID_TOP, TOUCH_WAIT_HEIGHT
+from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_CLOSE_DELAY, LID_TOP, TOUCH_WAIT_HEIGHT, HiddenBinEnv
+from gm_rl.modules.target_head import named_colour
 
 pytestmark = pytest.mark.sim
 
@@ -74,6 +75,9 @@ def test_subtask_events_and_expert_success(cached_env):
         instructions = instructions.tolist() if hasattr(instructions, "tolist") else list(instructions)
         assert instructions[-1].startswith("touch the lid of the bin that holds the")
         assert len(set(instructions)) >= min(k, 2)
+        # every sub-task names a cube of the task's palette: the memory cue's colour label; the touch's is put_in_bin's
+        rgb, named = named_colour(instructions, HiddenBinEnv.cube_colours)
+        assert named.all() and torch.equal(rgb[-1], rgb[0]), instructions
 
 
 def test_success_survives_the_reset_that_follows_it(cached_env):
