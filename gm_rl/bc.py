@@ -498,12 +498,9 @@ def fit_normalizers(policy, episodes: list) -> None:
 
 def task_cube_colours(env_id) -> dict:
     """The registered task ``env_id``'s ``cube_colours`` ({} for another env or none)."""
-    from mani_skill.utils.registration import REGISTERED_ENVS
+    from gm_rl.data.demos import task_class
 
-    import gm_rl.envs  # noqa: F401  (registers the GM- tasks)
-
-    task = REGISTERED_ENVS[env_id].cls if env_id in REGISTERED_ENVS else None
-    return dict(getattr(task, "cube_colours", {}) or {})
+    return dict(getattr(task_class(env_id), "cube_colours", {}) or {})
 
 
 def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False,

@@ -483,15 +483,22 @@ CONFIG_KEYS = ("env_id", "cameras", "image_size", "seed", "num_subtasks", "only_
 """dataset.json fields a rerun must match (so a resumed dataset is one consistent collection)."""
 
 
+def task_class(env_id):
+    """The env class registered as ``env_id`` with ManiSkill (the GM- tasks registered first), or None."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    import gm_rl.envs  # noqa: F401  (registers the GM- tasks)
+
+    return REGISTERED_ENVS[env_id].cls if env_id in REGISTERED_ENVS else None
+
+
 def revisions(env_id: str) -> dict:
     """{"task": r, "expert": r}: the revisions (``GMTaskEnv.revision``, ``ScriptedExpert.revision``) of
     ``env_id``'s registered task and expert (1 where either is not a GM class). A dataset records them,
     and one collected before ``revision`` existed counts as ``{"task": 1, "expert": 1}``."""
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
     from gm_rl.envs.experts import EXPERTS
 
-    task = REGISTERED_ENVS[env_id].cls if env_id in REGISTERED_ENVS else None
+    task = task_class(env_id)
     expert = EXPERTS.get(env_id)
     return {"task": int(getattr(task, "revision", 1)), "expert": int(getattr(expert, "revision", 1))}
 
