@@ -34,7 +34,7 @@ from gm_rl.losses import (existence_loss, insertion_labels, insertion_loss, move
                           static_bodies, temporal_loss, update_loss)
 from gm_rl.memory.ops import where_batch
 from gm_rl.modules.action_head import CompletionHead, DiffusionActionHead
-from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
+from gm_rl.modules.action_prior import GRIPPER_LOGIT, PRIOR, PointerActionPrior, prior_loss
 from gm_rl.modules.backbone import Backbone
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_labeler import GaussianLabeler
@@ -276,7 +276,8 @@ class SequenceBC:
         if prior is None:
             zero = torch.zeros((), device=self.device)
             return zero, zero
-        return prior_loss(prior, td.get(("policy", "prior_position")), td.get("action_chunk")[:, 0], mask, parts=True)
+        return prior_loss(prior, td.get(("policy", "prior_position")), td.get("action_chunk")[:, 0], mask, parts=True,
+                          gripper_logit=td.get(GRIPPER_LOGIT, None))
 
     def _reduce(self, parts: dict) -> dict:
         """{term: (numerator, denominator)} -> {term: numerator / denominator summed over ranks}."""

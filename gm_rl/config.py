@@ -140,6 +140,7 @@ class PolicyConfig:
     pointer_goal_label: bool = False  # the goal pointer is also told its token (target_head.goal_slot), as the object pointer is
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)
+    prior_gripper: str = "regress"  # beyond the paper: "classify": the prior's gripper is a logit (BCE on open vs closed) acting +-1 (action_prior.gripper_action)
     prior_context: str = "backbone"  # the prior reads "backbone" (the backbone's context) | "state" (Z_S, instruction, tau: StateActionPrior)
     pointer_hue: bool = False  # the object pointer's keys also see each token's hue (yellow vs orange under shading)
     pointer_hard: bool = False  # at inference the pointer takes its highest-scoring token instead of the softmax mix
@@ -199,6 +200,7 @@ CHOICES = {
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),
     "policy.action_prior": ("none", "pointer"),
+    "policy.prior_gripper": ("regress", "classify"),
 }
 _SECTION_CLASS = {"memory": "MemoryConfig", "uma": "UMAConfig", "policy": "PolicyConfig"}
 

@@ -79,10 +79,10 @@ def make_prior(config: Config, tau) -> PointerActionPrior:
     """The action prior of ``config.policy.prior_context``: on the backbone's context or on the state."""
     p = config.policy
     if p.prior_context == "backbone":
-        return PointerActionPrior(config.uma.llm_dim, action_dim=p.action_dim)
+        return PointerActionPrior(config.uma.llm_dim, action_dim=p.action_dim, gripper=p.prior_gripper)
     if p.prior_context == "state":
         return StateActionPrior(config.uma.llm_dim, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
-                                action_dim=p.action_dim)
+                                action_dim=p.action_dim, gripper=p.prior_gripper)
     raise ValueError(f"PolicyConfig.prior_context must be 'backbone' or 'state', got {p.prior_context!r}")
 
 

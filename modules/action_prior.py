@@ -12,7 +12,9 @@ predicted from the context:
 
 ``o_obj``, ``o_goal`` [B,3] are the pointer's TCP-relative offsets in the controller's 0.1 m steps.
 Rotation and gripper are ``tanh`` of the same MLP. It is trained by its own regression on the
-expert's next action (``prior_loss``, weight ``lambda_prior``). The diffusion head then models the
+expert's next action (``prior_loss``, weight ``lambda_prior``). With ``gripper="classify"`` the
+gripper output is instead a logit trained by BCE on open (+1) vs closed (-1) and the prior acts its
+sign (beyond the paper; why below, at ``gripper_action``). The diffusion head then models the
 residual chunk ``a_{t:t+H} - prior`` (``DiffusionActionHead(prior_key=...)``), so it keeps the
 paper's multimodal head, while the prior carries the saturated, geometric part it failed to learn.
 This is the residual-policy idea of Johannink et al. 2019 and Silver et al. 2018, applied to a
@@ -21,7 +23,8 @@ keypoint-conditioned policies such as Act3D and PerAct. The prior reads no privi
 
 Keys: reads ``("policy","context")`` [B,d] and ``("policy","target_offset")`` [B,6]; writes
 ``("policy","action_prior")`` [B,7] in ``pd_ee_delta_pose`` units and ``("policy","prior_position")``
-[B,3], its position before the clamp (for the loss).
+[B,3], its position before the clamp (for the loss); with ``gripper="classify"`` also
+``("policy","prior_gripper_logit")`` [B,1] (> 0: open).
 """
 from __future__ import annotations
 
@@ -36,7 +39,19 @@ from gm_rl.modules.target_head import fourier
 
 
 PRIOR = ("policy", "action_prior")
+GRIPPER_LOGIT = ("policy", "prior_gripper_logit")
 FINE = 14  # width of fine_features
+GRIPPER_MODES = ("regress", "classify")
+
+
+def gripper_action(logit: torch.Tensor) -> torch.Tensor:
+    """The gripper command of a logit [B,1]: +1 (open) where logit >= 0, else -1 (closed).
+
+    Why a class and not a regression: the expert's gripper label is +1 or -1 and switches within a
+    step (grasp, release). A regression of it averages both sides near the switch; closed loop
+    (docs/RESULTS.md, session 17) the regressed prior commanded +0.3 / +0.9 while holding the cube,
+    where the expert commands -1, and dropped it. Acting the class keeps the command saturated."""
+    return torch.where(logit >= 0, torch.ones_like(logit), -torch.ones_like(logit))
 
 
 def fine_features(offset: torch.Tensor) -> torch.Tensor:
@@ -56,11 +71,15 @@ class PointerActionPrior(TensorDictModuleBase):
     in_keys = [("policy", "context"), ("policy", "target_offset")]
     out_keys = [PRIOR, ("policy", "prior_position")]
 
-    def __init__(self, dim: int, hidden: int = 128, action_dim: int = 7):
+    def __init__(self, dim: int, hidden: int = 128, action_dim: int = 7, gripper: str = "regress"):
         super().__init__()
         if action_dim < 4:
             raise ValueError(f"PointerActionPrior needs a position action in the first 3 dims, got action_dim={action_dim}")
-        self.action_dim = action_dim
+        if gripper not in GRIPPER_MODES:
+            raise ValueError(f"PointerActionPrior gripper must be one of {list(GRIPPER_MODES)}, got {gripper!r}")
+        self.action_dim, self.gripper = action_dim, gripper
+        if gripper == "classify":
+            self.out_keys = self.out_keys + [GRIPPER_LOGIT]
         self.net = nn.Sequential(nn.Linear(dim + 6 * 9 + FINE, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
                                  nn.Linear(hidden, 9 + action_dim - 3))
         # start as "head for the object" (a = 1, b = c = 0): the most common phase, and a prior that moves
@@ -79,7 +98,13 @@ class PointerActionPrior(TensorDictModuleBase):
         a, b, c, rest = out[:, :3], out[:, 3:6], out[:, 6:9], out[:, 9:]
         position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
         tensordict.set(("policy", "prior_position"), position)
-        tensordict.set(PRIOR, torch.cat([position.clamp(-1.0, 1.0), torch.tanh(rest)], -1))
+        if self.gripper == "classify":  # the last action dim is the gripper (envs/controller.py)
+            logit = rest[:, -1:]
+            tensordict.set(GRIPPER_LOGIT, logit)
+            rest = torch.cat([torch.tanh(rest[:, :-1]), gripper_action(logit)], -1)
+        else:
+            rest = torch.tanh(rest)
+        tensordict.set(PRIOR, torch.cat([position.clamp(-1.0, 1.0), rest], -1))
         return tensordict
 
 
@@ -104,8 +129,8 @@ class StateActionPrior(PointerActionPrior):
     """
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 hidden: int = 128, action_dim: int = 7):
-        super().__init__(dim, hidden, action_dim)
+                 hidden: int = 128, action_dim: int = 7, gripper: str = "regress"):
+        super().__init__(dim, hidden, action_dim, gripper)
         self.in_keys = [("policy", "z_s"), ("task", "text_embedding"), subtask_key, ("policy", "target_offset")]
         self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
         self.state = nn.Sequential(nn.Linear(dim + text_dim + 2 * time_bands, dim), nn.ReLU(), nn.Linear(dim, dim))
@@ -121,12 +146,19 @@ class StateActionPrior(PointerActionPrior):
 
 
 def prior_loss(prior: torch.Tensor, position: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None,
-               parts: bool = False):
+               parts: bool = False, gripper_logit: torch.Tensor | None = None):
     """Smooth-L1 of the prior [B,A] against the expert's next action target [B,A]; position [B,3] is
     the unclamped position. Where the clamp saturates on the wrong side it passes no gradient, so
     the excess beyond the box is penalised there too (only there: a far target saturates rightly).
-    ``parts``: (sum, count)."""
-    err = F.smooth_l1_loss(prior, target.to(prior.dtype), reduction="none").mean(-1)
+    ``gripper_logit`` [B,1] (``gripper="classify"``): the last dim's term is the BCE of the logit on
+    target > 0 (open) instead. ``parts``: (sum, count)."""
+    target = target.to(prior.dtype)
+    err = F.smooth_l1_loss(prior, target, reduction="none")
+    if gripper_logit is not None:
+        opened = (target[:, -1:] > 0).to(gripper_logit.dtype)
+        bce = F.binary_cross_entropy_with_logits(gripper_logit, opened, reduction="none").to(err.dtype)
+        err = torch.cat([err[:, :-1], bce], -1)
+    err = err.mean(-1)
     t = target[:, :3].to(position.dtype)
     wrong = (position.abs() > 1.0) & (torch.sign(position) != torch.sign(t))
     err = err + ((position.abs() - 1.0) * wrong).sum(-1) * 0.1

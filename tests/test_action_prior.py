@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 
 from gm_rl.modules.action_head import DiffusionActionHead
-from gm_rl.modules.action_prior import PRIOR, PointerActionPrior, prior_loss
+from gm_rl.modules.action_prior import GRIPPER_LOGIT, PRIOR, PointerActionPrior, prior_loss
 
 
 def _td(offset, dim=16, b=None):
@@ -55,6 +55,52 @@ def test_prior_learns_a_waypoint_above_the_object():
     assert loss < 0.01
 
 
+def test_classified_gripper_acts_saturated_and_its_loss_is_the_bce():
+    prior = PointerActionPrior(16, gripper="classify")
+    with torch.no_grad():
+        prior.net[-1].bias[-1] = -0.01  # a logit just below 0 -> closed
+    out = prior(_td(torch.randn(4, 6)))
+    assert out[GRIPPER_LOGIT].shape == (4, 1) and GRIPPER_LOGIT in prior.out_keys
+    torch.testing.assert_close(out[PRIOR][:, -1], -torch.ones(4))
+    target = out[PRIOR].detach().clone()
+    target[:, -1] = torch.tensor([1.0, -1.0, 1.0, -1.0])
+    logit = torch.tensor([[-0.01], [-0.01], [-0.01], [-0.01]], requires_grad=True)
+    loss = prior_loss(out[PRIOR].detach(), out["policy", "prior_position"].detach(), target, gripper_logit=logit)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logit, torch.tensor([[1.0], [0.0], [1.0], [0.0]]))
+    torch.testing.assert_close(loss, bce / 7)  # the other six dims are exact
+    loss.backward()
+    assert (logit.grad[[0, 2]] < 0).all() and (logit.grad[[1, 3]] > 0).all()  # towards open / closed
+    with pytest.raises(ValueError, match="gripper must be one of"):
+        PointerActionPrior(16, gripper="threshold")
+
+
+def test_classified_gripper_learns_a_sharp_switch_the_regression_blurs():
+    """The expert closes within ~1 cm of the object: a label that flips over a short distance. The
+    class keeps the command at +-1 on both sides; the regression's tanh passes through values in between."""
+    torch.manual_seed(0)
+    fitted = {}
+    for mode in ("regress", "classify"):
+        prior = PointerActionPrior(8, gripper=mode)
+        opt = torch.optim.Adam(prior.parameters(), lr=3e-3)
+        for _ in range(300):
+            offset = torch.randn(128, 6) * 0.3
+            target = torch.zeros(128, 7)
+            target[:, :3] = offset[:, :3].clamp(-1, 1)
+            target[:, 6] = torch.where(offset[:, :3].norm(dim=-1) < 0.3, -1.0, 1.0)  # closed within 3 cm
+            out = prior(_td(offset, dim=8))
+            loss = prior_loss(out[PRIOR], out["policy", "prior_position"], target, gripper_logit=out.get(GRIPPER_LOGIT, None))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        offset = torch.randn(512, 6) * 0.3
+        with torch.no_grad():
+            fitted[mode] = (prior(_td(offset, dim=8))[PRIOR][:, 6], torch.where(offset[:, :3].norm(dim=-1) < 0.3, -1.0, 1.0))
+    grip, label = fitted["classify"]
+    assert grip.abs().eq(1).all() and (grip == label).float().mean() > 0.9
+    grip, label = fitted["regress"]
+    assert (grip.abs() < 0.9).float().mean() > (fitted["classify"][0].abs() < 0.9).float().mean()
+
+
 @pytest.mark.parametrize("with_prior", [False, True])
 def test_diffusion_head_residual_mode_adds_the_prior_back(with_prior):
     torch.manual_seed(0)
@@ -86,6 +132,10 @@ def test_make_policy_inserts_the_prior_only_with_the_pointer():
         make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.target_head": "mlp"}))
     with pytest.raises(ValueError, match="action_prior"):
         make_policy(get_config("tiny").replace(**{"policy.action_prior": "waypoint"}))
+    with pytest.raises(ValueError, match="PolicyConfig.prior_gripper must be one of"):
+        make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.prior_gripper": "sign"}))
+    classify = make_policy(get_config("tiny").replace(**{"policy.action_prior": "pointer", "policy.prior_gripper": "classify"}))
+    assert [m.gripper for m in classify.module if isinstance(m, PointerActionPrior)] == ["classify"]
 
 
 def test_a_policy_with_a_prior_starts_from_a_checkpoint_without_one(tmp_path):

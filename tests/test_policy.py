@@ -409,6 +409,22 @@ def test_single_step_bc_lowers_the_loss_and_samples_real_steps(cfg):
     assert before["target"] == 0.0  # the synthetic episode has no target labels
 
 
+def test_single_step_bc_trains_a_classified_gripper(cfg):
+    """``policy.prior_gripper="classify"``: the prior's loss, with the gripper's BCE, falls on a fixed batch."""
+    c = cfg.replace(**{"policy.action_prior": "pointer", "policy.prior_gripper": "classify"})
+    torch.manual_seed(0)
+    policy = make_policy(c)
+    episodes = [_cached_synthetic_episode(policy, c)]
+    batch = sample_steps(episodes, [0], 8, torch.Generator().manual_seed(0))
+    trainer = SequenceBC(policy, torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=1e-3))
+    torch.manual_seed(2)
+    before = trainer.single_step(batch)
+    for _ in range(5):
+        torch.manual_seed(2)
+        after = trainer.single_step(batch)
+    assert after["prior"] < before["prior"]
+
+
 def test_sample_steps_counts_steps_since_the_subtask_began():
     subtask = torch.tensor([0, 0, 0, 1, 1, 2, 2, 2]).reshape(-1, 1)
     episode = TensorDict({("task", "subtask"): subtask, "x": torch.arange(8.0)}, [8])
