@@ -78,11 +78,12 @@ def proprio_dim_of(env) -> int:
 def make_prior(config: Config, tau) -> PointerActionPrior:
     """The action prior of ``config.policy.prior_context``: on the backbone's context or on the state."""
     p = config.policy
+    kwargs = dict(action_dim=p.action_dim, gripper=p.prior_gripper, teacher_offsets=p.prior_teacher_offsets)
     if p.prior_context == "backbone":
-        return PointerActionPrior(config.uma.llm_dim, action_dim=p.action_dim, gripper=p.prior_gripper)
+        return PointerActionPrior(config.uma.llm_dim, **kwargs)
     if p.prior_context == "state":
         return StateActionPrior(config.uma.llm_dim, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,
-                                action_dim=p.action_dim, gripper=p.prior_gripper)
+                                **kwargs)
     raise ValueError(f"PolicyConfig.prior_context must be 'backbone' or 'state', got {p.prior_context!r}")
 
 

@@ -21,6 +21,10 @@ This is the residual-policy idea of Johannink et al. 2019 and Silver et al. 2018
 learned base. The base's geometry (waypoint = object or goal + offset) is the structure of
 keypoint-conditioned policies such as Act3D and PerAct. The prior reads no privileged key.
 
+With ``teacher_offsets`` the prior reads the labelled offsets ``"target_offset"`` [B,6] (the
+privileged object and goal relative to the TCP, ``bc.cache_episode``) in training mode, and the
+pointer's at inference (beyond the paper; why below, at ``__init__``).
+
 Keys: reads ``("policy","context")`` [B,d] and ``("policy","target_offset")`` [B,6]; writes
 ``("policy","action_prior")`` [B,7] in ``pd_ee_delta_pose`` units and ``("policy","prior_position")``
 [B,3], its position before the clamp (for the loss); with ``gripper="classify"`` also
@@ -71,8 +75,20 @@ class PointerActionPrior(TensorDictModuleBase):
     in_keys = [("policy", "context"), ("policy", "target_offset")]
     out_keys = [PRIOR, ("policy", "prior_position")]
 
-    def __init__(self, dim: int, hidden: int = 128, action_dim: int = 7, gripper: str = "regress"):
+    def __init__(self, dim: int, hidden: int = 128, action_dim: int = 7, gripper: str = "regress",
+                 teacher_offsets: bool = False):
+        """``teacher_offsets``: train on the labelled offsets, act on the pointer's.
+
+        Why: fitted on the pointer's own offsets, which are about 1 cm off, a regression of the
+        expert's action shrinks its coefficient on them wherever the true offsets vary less than the
+        pointer's error (errors-in-variables attenuation). Beside the cube, where the demonstrations
+        are aligned within millimetres, the prior learned to ignore the offset. Closed loop
+        (docs/RESULTS.md, session 18) it then hovered with xy actions of about 0 while its own pointer
+        said 2 cm and the expert asked 0.2. Fitted on the true offsets, it learns the expert's
+        function of them (a = 1 there), and acting it on the pointer's estimate is the expert on a
+        perceived object, which solved 20 of 20 episodes at 2 sub-tasks (session 12)."""
         super().__init__()
+        self.teacher_offsets = teacher_offsets
         if action_dim < 4:
             raise ValueError(f"PointerActionPrior needs a position action in the first 3 dims, got action_dim={action_dim}")
         if gripper not in GRIPPER_MODES:
@@ -93,7 +109,12 @@ class PointerActionPrior(TensorDictModuleBase):
 
     def act(self, tensordict: TensorDictBase, context: torch.Tensor) -> TensorDictBase:
         """The prior's action from ``context`` [B,d] and the pointer's offsets."""
-        offset = tensordict.get(("policy", "target_offset")).to(context.dtype)
+        key = "target_offset" if self.training and self.teacher_offsets else ("policy", "target_offset")
+        offset = tensordict.get(key, None)
+        if offset is None:
+            raise KeyError(f"PointerActionPrior(teacher_offsets=True) trains on the labelled offsets {key!r} [B,6] "
+                           "(bc.cache_episode writes them); the batch has none")
+        offset = offset.to(context.dtype)
         out = self.net(torch.cat([context, fourier(offset), fine_features(offset)], -1))
         a, b, c, rest = out[:, :3], out[:, 3:6], out[:, 6:9], out[:, 9:]
         position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
@@ -129,8 +150,8 @@ class StateActionPrior(PointerActionPrior):
     """
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 hidden: int = 128, action_dim: int = 7, gripper: str = "regress"):
-        super().__init__(dim, hidden, action_dim, gripper)
+                 hidden: int = 128, action_dim: int = 7, gripper: str = "regress", teacher_offsets: bool = False):
+        super().__init__(dim, hidden, action_dim, gripper, teacher_offsets)
         self.in_keys = [("policy", "z_s"), ("task", "text_embedding"), subtask_key, ("policy", "target_offset")]
         self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
         self.state = nn.Sequential(nn.Linear(dim + text_dim + 2 * time_bands, dim), nn.ReLU(), nn.Linear(dim, dim))

@@ -101,6 +101,45 @@ def test_classified_gripper_learns_a_sharp_switch_the_regression_blurs():
     assert (grip.abs() < 0.9).float().mean() > (fitted["classify"][0].abs() < 0.9).float().mean()
 
 
+def test_teacher_offsets_train_on_the_labels_and_act_on_the_pointer():
+    prior = PointerActionPrior(8, teacher_offsets=True)
+    pointer, label = torch.full((2, 6), 0.5), torch.full((2, 6), -0.5)
+    td = _td(pointer, dim=8).set("target_offset", label)
+    torch.testing.assert_close(prior.train()(td)[PRIOR][:, :3], label[:, :3])  # the initial prior heads for its offsets
+    torch.testing.assert_close(prior.eval()(td)[PRIOR][:, :3], pointer[:, :3])
+    with pytest.raises(KeyError, match="labelled offsets 'target_offset'"):
+        prior.train()(_td(pointer, dim=8))
+
+
+def test_teacher_offsets_keep_the_prior_from_ignoring_a_noisy_pointer():
+    """Beside the cube the true offsets vary by millimetres and the pointer errs by a centimetre. Fitted on
+    the pointer's offsets, the regression shrinks its response to them (errors in variables); fitted on
+    the labels, it follows a 2 cm offset as the expert does."""
+    torch.manual_seed(0)
+    response = {}
+    for teacher in (False, True):
+        prior = PointerActionPrior(8, teacher_offsets=teacher).train()
+        opt = torch.optim.Adam(prior.parameters(), lr=3e-3)
+        context = torch.zeros(256, 8)
+        for _ in range(300):
+            true = torch.randn(256, 6) * 0.05
+            td = TensorDict({("policy", "context"): context, ("policy", "target_offset"): true + torch.randn(256, 6) * 0.1,
+                             "target_offset": true}, [256])
+            target = torch.zeros(256, 7)
+            target[:, :3] = true[:, :3]  # the expert: clamp(o_obj)
+            out = prior(td)
+            loss = prior_loss(out[PRIOR], out["policy", "prior_position"], target)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        offset = torch.zeros(1, 6)
+        offset[0, 1] = 0.2  # the pointer says: 2 cm to the left
+        with torch.no_grad():
+            response[teacher] = float(prior.eval()(TensorDict({("policy", "context"): torch.zeros(1, 8),
+                                                                ("policy", "target_offset"): offset}, [1]))[PRIOR][0, 1])
+    assert response[True] > 0.15 and response[False] < 0.1, response
+
+
 @pytest.mark.parametrize("with_prior", [False, True])
 def test_diffusion_head_residual_mode_adds_the_prior_back(with_prior):
     torch.manual_seed(0)
