@@ -141,6 +141,7 @@ class PolicyConfig:
     action_prior: str = "none"  # "pointer": the diffusion head refines PointerActionPrior's action (needs the pointer)
     residual: bool = True  # action_prior="pointer": sample the diffusion residual (False: act with the prior alone)
     prior_gripper: str = "regress"  # beyond the paper: "classify": the prior's gripper is a logit (BCE on open vs closed) acting +-1 (action_prior.gripper_action)
+    prior_form: str = "linear"  # beyond the paper: "primitives": the prior's position mixes the experts' funnel primitives on the offsets (action_prior.primitive_actions)
     prior_teacher_offsets: bool = False  # beyond the paper: the prior trains on the labelled offsets ("target_offset"), acts on the pointer's (PointerActionPrior)
     prior_context: str = "backbone"  # the prior reads "backbone" (the backbone's context) | "state" (Z_S, instruction, tau: StateActionPrior)
     pointer_hue: bool = False  # the object pointer's keys also see each token's hue (yellow vs orange under shading)
@@ -202,6 +203,7 @@ CHOICES = {
     "policy.memory_type": ("gaussian", "token2d"),
     "policy.action_prior": ("none", "pointer"),
     "policy.prior_gripper": ("regress", "classify"),
+    "policy.prior_form": ("linear", "primitives"),
 }
 _SECTION_CLASS = {"memory": "MemoryConfig", "uma": "UMAConfig", "policy": "PolicyConfig"}
 

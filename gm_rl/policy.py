@@ -78,7 +78,8 @@ def proprio_dim_of(env) -> int:
 def make_prior(config: Config, tau) -> PointerActionPrior:
     """The action prior of ``config.policy.prior_context``: on the backbone's context or on the state."""
     p = config.policy
-    kwargs = dict(action_dim=p.action_dim, gripper=p.prior_gripper, teacher_offsets=p.prior_teacher_offsets)
+    kwargs = dict(action_dim=p.action_dim, gripper=p.prior_gripper, teacher_offsets=p.prior_teacher_offsets,
+                  form=p.prior_form)
     if p.prior_context == "backbone":
         return PointerActionPrior(config.uma.llm_dim, **kwargs)
     if p.prior_context == "state":

@@ -21,6 +21,16 @@ This is the residual-policy idea of Johannink et al. 2019 and Silver et al. 2018
 learned base. The base's geometry (waypoint = object or goal + offset) is the structure of
 keypoint-conditioned policies such as Act3D and PerAct. The prior reads no privileged key.
 
+With ``form="primitives"`` the position is instead a learned mixture of the scripted experts' own
+geometric primitives evaluated on the offsets (``primitive_actions``: approach the object through
+the descent funnel, carry it to the goal, touch the goal from above, rise, stay):
+
+    dp_prior = clamp(sum_k w_k P_k(o_obj, o_goal) + c, -1, 1)      (w = softmax, c: MLP(context, o))
+
+so what is learned is which phase runs (and a small correction), not the geometry. This is the
+primitive-selection structure of options and motion-primitive policies (e.g. Dalal et al. 2021's
+RAPS, Nasiriany et al. 2022's MAPLE), with the primitives' arguments from the pointer.
+
 With ``teacher_offsets`` the prior reads the labelled offsets ``"target_offset"`` [B,6] (the
 privileged object and goal relative to the TCP, ``bc.cache_episode``) in training mode, and the
 pointer's at inference (beyond the paper; why below, at ``__init__``).
@@ -46,6 +56,29 @@ PRIOR = ("policy", "action_prior")
 GRIPPER_LOGIT = ("policy", "prior_gripper_logit")
 FINE = 14  # width of fine_features
 GRIPPER_MODES = ("regress", "classify")
+FORMS = ("linear", "primitives")
+PRIMITIVES = ("approach", "carry", "touch", "rise", "stay")
+
+
+def primitive_actions(offset: torch.Tensor) -> torch.Tensor:
+    """The experts' position primitives on TCP-relative offsets [B,6] (object, goal; 0.1 m units)
+    -> [B,5,3] position actions in [-1,1], in the order of ``PRIMITIVES``.
+
+    approach: ``primitives.pick_place``'s funnel onto the object; carry: its funnel of the held
+    object onto the goal (the TCP moves as the object should); touch: ``hidden_bin.touch``'s funnel
+    onto the goal, from ``SAFE_HEIGHT``; rise: straight up at full speed; stay: no motion."""
+    from gm_rl.envs.experts import primitives as P
+    from gm_rl.envs.experts.hidden_bin import SAFE_HEIGHT
+
+    obj, goal = offset[:, :3] * P.POS_SCALE, offset[:, 3:] * P.POS_SCALE  # metres, the TCP at the origin
+    zero = torch.zeros_like(obj)
+    approach = P.funnel_target(zero, obj)
+    carry = P.funnel_target(obj, goal, gain=P.CARRY_GAIN, climb=P.CARRY_CLIMB) - obj
+    touch = P.funnel_target(zero, goal, top=SAFE_HEIGHT, dead_zone=0.03)
+    moves = torch.stack([approach, carry, touch], 1) / P.POS_SCALE
+    rise = torch.zeros_like(obj)
+    rise[:, 2] = 1.0
+    return torch.cat([moves, rise.unsqueeze(1), zero.unsqueeze(1)], 1).clamp(-1.0, 1.0)
 
 
 def gripper_action(logit: torch.Tensor) -> torch.Tensor:
@@ -76,8 +109,9 @@ class PointerActionPrior(TensorDictModuleBase):
     out_keys = [PRIOR, ("policy", "prior_position")]
 
     def __init__(self, dim: int, hidden: int = 128, action_dim: int = 7, gripper: str = "regress",
-                 teacher_offsets: bool = False):
-        """``teacher_offsets``: train on the labelled offsets, act on the pointer's.
+                 teacher_offsets: bool = False, form: str = "linear"):
+        """``form``: "linear" (a, b, c per axis) or "primitives" (``primitive_actions`` mixed).
+        ``teacher_offsets``: train on the labelled offsets, act on the pointer's.
 
         Why: fitted on the pointer's own offsets, which are about 1 cm off, a regression of the
         expert's action shrinks its coefficient on them wherever the true offsets vary less than the
@@ -93,7 +127,9 @@ class PointerActionPrior(TensorDictModuleBase):
             raise ValueError(f"PointerActionPrior needs a position action in the first 3 dims, got action_dim={action_dim}")
         if gripper not in GRIPPER_MODES:
             raise ValueError(f"PointerActionPrior gripper must be one of {list(GRIPPER_MODES)}, got {gripper!r}")
-        self.action_dim, self.gripper = action_dim, gripper
+        if form not in FORMS:
+            raise ValueError(f"PointerActionPrior form must be one of {list(FORMS)}, got {form!r}")
+        self.action_dim, self.gripper, self.form = action_dim, gripper, form
         if gripper == "classify":
             self.out_keys = self.out_keys + [GRIPPER_LOGIT]
         self.net = nn.Sequential(nn.Linear(dim + 6 * 9 + FINE, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
@@ -103,6 +139,12 @@ class PointerActionPrior(TensorDictModuleBase):
         with torch.no_grad():
             self.net[-1].bias.zero_()
             self.net[-1].bias[:3] = 1.0
+        if form == "primitives":
+            # the mixture's logits and correction, a head of its own beside the linear form's outputs
+            # (which it leaves unused), so a checkpoint of the linear form loads all else
+            self.mix = nn.Linear(hidden, len(PRIMITIVES) + 3)
+            nn.init.zeros_(self.mix.weight)
+            nn.init.zeros_(self.mix.bias)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self.act(tensordict, tensordict.get(("policy", "context")))
@@ -115,9 +157,15 @@ class PointerActionPrior(TensorDictModuleBase):
             raise KeyError(f"PointerActionPrior(teacher_offsets=True) trains on the labelled offsets {key!r} [B,6] "
                            "(bc.cache_episode writes them); the batch has none")
         offset = offset.to(context.dtype)
-        out = self.net(torch.cat([context, fourier(offset), fine_features(offset)], -1))
+        hidden = self.net[:-1](torch.cat([context, fourier(offset), fine_features(offset)], -1))
+        out = self.net[-1](hidden)
         a, b, c, rest = out[:, :3], out[:, 3:6], out[:, 6:9], out[:, 9:]
-        position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
+        if self.form == "primitives":
+            mix = self.mix(hidden)
+            weights = mix[:, :len(PRIMITIVES)].softmax(-1)
+            position = (weights.unsqueeze(-1) * primitive_actions(offset)).sum(1) + mix[:, len(PRIMITIVES):]
+        else:
+            position = a * offset[:, :3] + b * offset[:, 3:] + c  # before the clamp: prior_loss needs it
         tensordict.set(("policy", "prior_position"), position)
         if self.gripper == "classify":  # the last action dim is the gripper (envs/controller.py)
             logit = rest[:, -1:]
@@ -150,8 +198,9 @@ class StateActionPrior(PointerActionPrior):
     """
 
     def __init__(self, dim: int, text_dim: int, time_bands: int, t_max: int, subtask_key=("policy", "subtask"),
-                 hidden: int = 128, action_dim: int = 7, gripper: str = "regress", teacher_offsets: bool = False):
-        super().__init__(dim, hidden, action_dim, gripper, teacher_offsets)
+                 hidden: int = 128, action_dim: int = 7, gripper: str = "regress", teacher_offsets: bool = False,
+                 form: str = "linear"):
+        super().__init__(dim, hidden, action_dim, gripper, teacher_offsets, form)
         self.in_keys = [("policy", "z_s"), ("task", "text_embedding"), subtask_key, ("policy", "target_offset")]
         self.subtask_key, self.time_bands, self.t_max = subtask_key, time_bands, t_max
         self.state = nn.Sequential(nn.Linear(dim + text_dim + 2 * time_bands, dim), nn.ReLU(), nn.Linear(dim, dim))

@@ -140,6 +140,53 @@ def test_teacher_offsets_keep_the_prior_from_ignoring_a_noisy_pointer():
     assert response[True] > 0.15 and response[False] < 0.1, response
 
 
+def test_primitives_are_the_experts_own_position_actions():
+    """On the true offsets each primitive is the HiddenBin expert's position action of its phase."""
+    from gm_rl.envs.experts import primitives as P
+    from gm_rl.envs.experts.hidden_bin import touch
+    from gm_rl.modules.action_prior import primitive_actions
+    from gm_rl.modules.target_head import target_offsets
+
+    torch.manual_seed(0)
+    b = 64
+    down = torch.tensor([0.0, 1.0, 0.0, 0.0]).expand(b, 4)  # TCP pointing down
+    tcp = torch.cat([torch.rand(b, 3) * torch.tensor([0.3, 0.4, 0.2]) + torch.tensor([-0.15, -0.2, 0.02]), down], -1)
+    obj = torch.cat([tcp[:, :3] + torch.randn(b, 3) * 0.05, torch.tensor([1.0, 0, 0, 0]).expand(b, 4)], -1)
+    goal = tcp[:, :3] + torch.randn(b, 3) * 0.1
+    prims = primitive_actions(target_offsets(obj, goal, tcp[:, :3]))
+    approach = P.pick_place(tcp, obj, goal, torch.zeros(b, dtype=torch.bool), funnel=True)
+    carry = P.pick_place(tcp, obj, goal, torch.ones(b, dtype=torch.bool), funnel=True)
+    torch.testing.assert_close(prims[:, 0], approach[:, :3])
+    away = (obj[:, :3] - goal).norm(dim=-1) > 0.012  # (at the goal the carry releases)
+    torch.testing.assert_close(prims[away, 1], carry[away, :3])
+    torch.testing.assert_close(prims[:, 2], touch(tcp, goal, funnel=True)[:, :3])
+    assert (prims[:, 3] == torch.tensor([0.0, 0.0, 1.0])).all() and (prims[:, 4] == 0).all()
+
+
+def test_primitives_prior_learns_to_pick_the_phase():
+    """The mixture learns from the context which primitive runs; its action is then the primitive's."""
+    from gm_rl.modules.action_prior import primitive_actions
+
+    torch.manual_seed(0)
+    prior = PointerActionPrior(8, form="primitives")
+    assert "mix" in dict(prior.named_children())
+    opt = torch.optim.Adam(prior.parameters(), lr=1e-2)
+    for _ in range(200):
+        offset = torch.randn(64, 6)
+        phase = torch.randint(0, 3, (64,))
+        context = torch.nn.functional.one_hot(phase, 8).float()  # the context names the phase
+        target = torch.zeros(64, 7)
+        target[:, :3] = primitive_actions(offset)[torch.arange(64), phase]
+        out = prior(TensorDict({("policy", "context"): context, ("policy", "target_offset"): offset}, [64]))
+        loss = prior_loss(out[PRIOR], out["policy", "prior_position"], target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss < 0.01
+    with pytest.raises(ValueError, match="form must be one of"):
+        PointerActionPrior(8, form="waypoints")
+
+
 @pytest.mark.parametrize("with_prior", [False, True])
 def test_diffusion_head_residual_mode_adds_the_prior_back(with_prior):
     torch.manual_seed(0)
