@@ -114,13 +114,13 @@ class PointerActionPrior(TensorDictModuleBase):
         ``teacher_offsets``: train on the labelled offsets, act on the pointer's.
 
         Why: fitted on the pointer's own offsets, which are about 1 cm off, a regression of the
-        expert's action shrinks its coefficient on them wherever the true offsets vary less than the
-        pointer's error (errors-in-variables attenuation). Beside the cube, where the demonstrations
-        are aligned within millimetres, the prior learned to ignore the offset. Closed loop
-        (docs/RESULTS.md, session 18) it then hovered with xy actions of about 0 while its own pointer
-        said 2 cm and the expert asked 0.2. Fitted on the true offsets, it learns the expert's
-        function of them (a = 1 there), and acting it on the pointer's estimate is the expert on a
-        perceived object, which solved 20 of 20 episodes at 2 sub-tasks (session 12)."""
+        expert's action shrinks its response to them wherever the true offsets vary less than the
+        pointer's error (errors-in-variables attenuation), as beside the cube. Fitted on the true
+        offsets it can learn the expert's function of them; acting that on the pointer's estimate is
+        the expert on a perceived object, which solved 20 of 20 episodes at 2 sub-tasks (session 12).
+        Measured (docs/RESULTS.md, session 18): with the linear form it did not help (30% against 60%
+        at 2 sub-tasks; beside the cube its a_y stayed about 0.2, so there the form was the cause, not
+        the noise); with the primitives 97% against 93%, within the noise of 30 episodes."""
         super().__init__()
         self.teacher_offsets = teacher_offsets
         if action_dim < 4:
