@@ -265,3 +265,21 @@ def test_num_subtasks_validation(cached_env):
         _reset(env, 0, 11)
     with pytest.raises(ValueError):
         make_env(ENV_ID, cameras="none", num_subtasks=1)
+
+
+def test_the_prior_primitives_span_the_experts_real_episode(cached_env):
+    """``policy.prior_form=primitives`` assumes the expert's position action is, at each step, one of
+    ``primitive_actions`` on the true offsets. On a real 3-sub-task episode it is, on nearly every step
+    (the exception: the last steps of ``put_in_bin``'s retreat, which slows as it nears its height)."""
+    from gm_rl.modules.action_prior import primitive_actions
+    from gm_rl.modules.target_head import target_offsets
+
+    env = cached_env(ENV_ID, "none", 64)
+    expert = make_expert(env)
+    td = _reset(env, 4, 3)
+    roll = env.rollout(150, expert, tensordict=td, auto_reset=False, break_when_any_done=True)
+    assert roll["next", "success"].any()
+    tcp = roll["privileged", "tcp_pose"].reshape(-1, 7)[:, :3]
+    offset = target_offsets(roll["privileged", "target_pose"].reshape(-1, 7), roll["privileged", "goal_pos"].reshape(-1, 3), tcp)
+    gap = (primitive_actions(offset) - roll["action"].reshape(-1, 7)[:, None, :3]).abs().amax(-1).amin(-1)
+    assert (gap < 1e-4).float().mean() > 0.9, gap
