@@ -68,13 +68,13 @@ def primitive_actions(offset: torch.Tensor) -> torch.Tensor:
     object onto the goal (the TCP moves as the object should); touch: ``hidden_bin.touch``'s funnel
     onto the goal, from ``SAFE_HEIGHT``; rise: straight up at full speed; stay: no motion."""
     from gm_rl.envs.experts import primitives as P
-    from gm_rl.envs.experts.hidden_bin import SAFE_HEIGHT
+    from gm_rl.envs.experts.hidden_bin import SAFE_HEIGHT, TOUCH_XY_TOLERANCE
 
     obj, goal = offset[:, :3] * P.POS_SCALE, offset[:, 3:] * P.POS_SCALE  # metres, the TCP at the origin
     zero = torch.zeros_like(obj)
     approach = P.funnel_target(zero, obj)
     carry = P.funnel_target(obj, goal, gain=P.CARRY_GAIN, climb=P.CARRY_CLIMB) - obj
-    touch = P.funnel_target(zero, goal, top=SAFE_HEIGHT, dead_zone=0.03)
+    touch = P.funnel_target(zero, goal, top=SAFE_HEIGHT, dead_zone=3 * TOUCH_XY_TOLERANCE)  # hidden_bin.touch's
     moves = torch.stack([approach, carry, touch], 1) / P.POS_SCALE
     rise = torch.zeros_like(obj)
     rise[:, 2] = 1.0

@@ -20,12 +20,13 @@ from gm_rl.envs.experts.base import ScriptedExpert, register_expert
 
 KIND_PUT_IN_BIN, KIND_PICK_PLACE, KIND_TOUCH_LID = 0, 1, 2
 SAFE_HEIGHT = 0.08  # travel this far above a touch point
+TOUCH_XY_TOLERANCE = 0.01  # touch: descend once this close in xy (the funnel: within 3x this)
 RETREAT_Z = 0.20  # after dropping the cube in a bin, rise to this height
 RELEASE_XY = 0.025  # (funnel expert) release a held cube within this xy distance of the bin's centre
 
 
-def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT, xy_tolerance: float = 0.01,
-          funnel: bool = False):
+def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT,
+          xy_tolerance: float = TOUCH_XY_TOLERANCE, funnel: bool = False):
     """One step towards touching ``point`` [B, 3] from above (gripper closed, TCP pointing down).
 
     Phases from the state: far in xy and low -> rise; far in xy -> travel at ``point + safe_height``;
