@@ -42,6 +42,7 @@ class Args:
     run_name: str = "default"
     env_ids: str = "GM-HiddenBin-v1"  # comma list: tasks trained together and evaluated one by one
     preset: str = "tiny"
+    profile: str = ""  # a named set of --set overrides applied before yours (gm_rl/profiles.py, e.g. "hiddenbin")
     cameras: str = "three_view"
     image_size: int = 64
     demos: int = 16  # demonstrations per task (seed indices 0..demos-1)
@@ -93,8 +94,9 @@ def parse_args(argv=None) -> Args:
 
 
 def recipe_config(args: Args):
-    """The model config: the preset, the recipe's defaults for the tiny CPU run, then ``--set``."""
+    """The model config: the preset, the recipe's defaults for the tiny CPU run, ``--profile``, then ``--set``."""
     from gm_rl.config import apply_overrides, get_config
+    from gm_rl.profiles import profile_overrides
 
     cfg = get_config(args.preset)
     if args.preset == "tiny":
@@ -104,7 +106,7 @@ def recipe_config(args: Args):
         # 4 markers); with 12 the two smallest, often the cube the instruction names, were dropped.
         cfg = cfg.replace(**{"memory.capacity": 1024, "encoder.live_gaussians": 512, "memory.visibility_aware": True,
                              "encoder.max_objects": 16})
-    return apply_overrides(cfg, args.overrides)
+    return apply_overrides(cfg, profile_overrides(args.profile) + args.overrides)
 
 
 def curriculum_stage(curriculum: str, iteration: int, total: int) -> int:

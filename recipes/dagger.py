@@ -61,12 +61,17 @@ def parse_args(argv=None):
 
 
 def learner_overrides(passthrough: list) -> list:
-    """The ``--set`` values among the training recipe's flags: the rollouts' learner gets them too,
-    so it acts as the policy it is trained as (e.g. ``policy.residual=False``)."""
-    return [passthrough[i + 1] for i, flag in enumerate(passthrough[:-1]) if flag == "--set"]
+    """The ``--profile``'s and ``--set`` values among the training recipe's flags, in the order the
+    recipe applies them: the rollouts' learner gets them too, so it acts as the policy it is trained
+    as (e.g. ``policy.residual=False``)."""
+    from gm_rl.profiles import profile_overrides
+
+    flags = list(zip(passthrough[:-1], passthrough[1:]))
+    profile = [profile_overrides(value) for flag, value in flags if flag == "--profile"]
+    return (profile[-1] if profile else []) + [value for flag, value in flags if flag == "--set"]
 
 
-def _finished(run: Path, total: int) -> bool:
+def run_finished(run: Path, total: int) -> bool:
     """Whether training run ``run`` has reached ``total`` iterations (its metrics.csv, written with
     each checkpoint)."""
     metrics = run / "metrics.csv"
@@ -95,7 +100,7 @@ def main(argv=None):
         rounds.append(str(root))
         run_name = f"{args.run_name}_r{r}"
         last = r == args.rounds - 1
-        if not last and _finished(Path(args.out) / run_name, args.pretrain_iterations + args.iterations):
+        if not last and run_finished(Path(args.out) / run_name, args.pretrain_iterations + args.iterations):
             print(f"round {r}: {run_name} already trained")  # (a rerun with more --rounds skips re-caching it)
             policy_ckpt = str(Path(args.out) / run_name / "checkpoint.pt")
             continue

@@ -1,0 +1,45 @@
+"""Named sets of config overrides: the configurations ``docs/RESULTS.md`` measured, by name.
+
+A profile is a list of ``section.field=value`` strings. The recipes apply it after the preset and
+the recipe's CPU defaults and before their own ``--set`` flags, so a ``--set`` still wins:
+
+    bash scripts/gm python recipes/bc_curriculum.py --profile hiddenbin --set policy.memory=False
+
+Why: by session 18 the best `GM-HiddenBin-v1` policy took 22 overrides collected over six
+sessions, spelled in ``docs/RESULTS.md`` as shell variables defined sections apart. A name keeps
+the measured configuration one flag away. Each entry says where it was measured; every switch is
+off by default in ``gm_rl.config``, so a profile never changes what the presets mean.
+"""
+from __future__ import annotations
+
+PROFILES: dict[str, list[str]] = {
+    # The `GM-HiddenBin-v1` policy of docs/RESULTS.md, sessions 12-18 ($O $W $P $C there, and the
+    # geometric write the 3-sub-task evaluations used).
+    "hiddenbin": [
+        # session 12: the action is the pointer's prior, no residual diffusion; session 13: a hard pointer, hue keys
+        "policy.action_prior=pointer", "policy.residual=False", "policy.pointer_hard=True", "policy.pointer_hue=True",
+        # session 13: stale sub-task indices in training; the goal pointer's looks and relation keys
+        "policy.stale_subtask_share=0.25", "policy.pointer_goal_looks=True", "policy.pointer_relation=True",
+        # session 14: the goal label, the colour match, goal-token dropout, completion cues
+        "policy.pointer_goal_label=True", "policy.pointer_goal_colour=True", "policy.pointer_goal_token_dropout=0.5",
+        "policy.pointer_goal_dropout_aux=True", "policy.completion_cues=True",
+        # session 16: the decoupled readout, 4,096 slots, the robot label on inserts, the goal pointer reads the memory
+        "uma.readout=decoupled", "memory.capacity=4096", "policy.insert_robot_label=True",
+        "policy.pointer_goal_memory=True",
+        # session 16: the geometric write keeps the cube under its lid (the learned write did not)
+        "memory.write_rule=geometric",
+        # session 17: the memory cue's colour taught from the instruction, a sharp cue
+        "policy.pointer_goal_memory_sharpness=20", "policy.lambda_goal_memory_colour=1.0",
+        # session 18: the experts' primitives as the prior's position action, trained on the labelled offsets
+        "policy.prior_form=primitives", "policy.prior_teacher_offsets=True",
+    ],
+}
+
+
+def profile_overrides(name: str) -> list[str]:
+    """The overrides of profile ``name`` ("" or "none": no overrides)."""
+    if name in ("", "none"):
+        return []
+    if name not in PROFILES:
+        raise KeyError(f"unknown --profile {name!r}; expected one of {sorted(PROFILES)} (gm_rl/profiles.py)")
+    return list(PROFILES[name])

@@ -1,0 +1,189 @@
+"""From nothing to an evaluated policy in one resumable command: the issue-5 budget as a recipe.
+
+    bash scripts/gm python recipes/chain.py                                  # GM-HiddenBin-v1, profile hiddenbin
+    bash scripts/gm python recipes/chain.py --run-name hb_chain_b --dagger-rounds 4 --eval-episodes 30
+
+Top to bottom, each stage resumable (a finished stage is skipped, a killed one resumes):
+(1) collect ``--demos`` scripted-expert demonstrations (``gm_rl.data.collect_demos``);
+(2) behaviour cloning from scratch: ``--bc-iterations`` single steps (``recipes/bc_curriculum.py``,
+    run ``<run-name>_bc``);
+(3) ``--dagger-rounds`` DAgger rounds on it (``recipes/dagger.py``, runs ``<run-name>_dag_r<i>``):
+    rollouts at ``--dagger-subtasks`` relabelled by the expert, then ``--dagger-iterations`` single
+    steps on the demonstrations plus every round;
+(4) the memory cue's gate, fitted alone in ``--cue-iterations`` sequence passes with the memory
+    threaded through whole episodes (run ``<run-name>_cue``; session 17: the gate is trained only
+    by the goal's loss in sequence mode);
+(5) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
+    and with the memory off at the largest count (issue 5's contrast).
+The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
+evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
+of the stages and the success rates. Every training stage gets ``--profile``'s overrides
+(``gm_rl/profiles.py``) and ``--set``'s after them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+
+# ---- config: the budget of docs/RESULTS.md's chain -----------------------------------------
+@dataclass
+class Args:
+    run_name: str = "hb_chain"
+    env_id: str = "GM-HiddenBin-v1"
+    profile: str = "hiddenbin"
+    demos: int = 240
+    demo_subtasks: str = "2,3,3,4,5"
+    demo_workers: int = 2
+    bc_iterations: int = 1500  # single steps from scratch
+    bc_lr: float = 1e-3
+    dagger_rounds: int = 3
+    dagger_episodes: int = 24  # rollouts per round
+    dagger_subtasks: str = "2,3"  # cycled over a round's rollouts
+    dagger_beta: float = 0.5  # round r executes the expert's action with probability beta * decay^r
+    dagger_beta_decay: float = 0.5
+    dagger_iterations: int = 800  # single steps per round, on the demonstrations plus every round
+    dagger_lr: float = 3e-4
+    cue_iterations: int = 20  # sequence passes fitting the memory cue's gate alone (0: skip)
+    eval_episodes: int = 100  # per sub-task count (0: no evaluation)
+    eval_subtasks: str = "2,3"
+    eval_memory_off: bool = True  # also evaluate the largest count with the memory off
+    steps_per_subtask: int = 50
+    wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
+    out: str = "runs/bc_curriculum"
+    chain_dir: str = "runs/chain"
+    overrides: list = field(default_factory=list)  # --set section.field=value, after the profile's
+
+
+def parse_args(argv=None) -> Args:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for name, value in asdict(Args()).items():
+        flag = "--" + name.replace("_", "-")
+        if name == "overrides":
+            p.add_argument("--set", dest=name, action="append", default=[], metavar="SECTION.FIELD=VALUE")
+        elif isinstance(value, bool):
+            p.add_argument(flag, default=value, action=argparse.BooleanOptionalAction)
+        else:
+            p.add_argument(flag, type=type(value), default=value)
+    return Args(**vars(p.parse_args(argv)))
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")  # atomic: a kill never leaves half a record
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)
+
+
+def chain_table(args: Args, record: dict) -> str:
+    """chain.md: the stages' minutes, then one row per evaluation."""
+    lines = [f"# Chain `{args.run_name}` on `{args.env_id}`", "", "| stage | minutes |", "|---|---|"]
+    lines += [f"| {stage} | {sec / 60:.1f} |" for stage, sec in record["seconds"].items()]
+    lines += [f"| **training total** | **{record['training_minutes']:.1f}** |", "",
+              "| sub-tasks | memory | success | episodes |", "|---|---|---|---|"]
+    for row in record["evals"]:
+        lines.append(f"| {row['num_subtasks']} | {'on' if row['memory'] else 'off'} | {100 * row['success_rate']:.0f}% "
+                     f"| {row['episodes']} |")
+    return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py " + " ".join(sys.argv[1:]) + "`", ""])
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    sys.path.insert(0, str(Path(__file__).parent))
+    import bc_curriculum
+    import dagger
+    import evaluate
+    from gm_rl.data import collect_demos
+    from gm_rl.profiles import profile_overrides
+
+    profile_overrides(args.profile)  # an unknown profile fails before any work
+    home = Path(args.chain_dir) / args.run_name
+    home.mkdir(parents=True, exist_ok=True)
+    path = home / "chain.json"
+    record = json.loads(path.read_text()) if path.exists() else dict(seconds={}, evals=[])
+    record["args"] = asdict(args)
+
+    def timed(stage, fn):
+        start = time.time()
+        result = fn()
+        record["seconds"][stage] = record["seconds"].get(stage, 0.0) + time.time() - start
+        record["training_minutes"] = sum(s for k, s in record["seconds"].items() if not k.startswith("eval")) / 60
+        write_json(path, record)
+        return result
+
+    # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
+    model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb",
+             *[x for o in args.overrides for x in ("--set", o)]]
+    data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
+            "--out", args.out, "--eval-episodes", "0", *model]
+    run = Path(args.out)
+
+    # ---- 1. demonstrations -------------------------------------------------------------------
+    fake = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks])
+    root = bc_curriculum.dataset_root(fake, args.env_id)
+    timed("1 demonstrations", lambda: collect_demos(root, args.env_id, args.demos,
+                                                    num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
+                                                    cameras=fake.cameras, image_size=fake.image_size,
+                                                    workers=args.demo_workers))
+
+    # ---- 2. behaviour cloning from scratch -------------------------------------------------
+    bc = f"{args.run_name}_bc"
+    if not dagger.run_finished(run / bc, args.bc_iterations):  # (a finished run would still re-cache its data)
+        timed("2 behaviour cloning", lambda: bc_curriculum.main([
+            "--run-name", bc, *data, "--pretrain-iterations", str(args.bc_iterations), "--iterations", "0",
+            "--lr", str(args.bc_lr), "--lr-schedule", "cosine", "--ckpt-every", "100"]))
+    policy = str(run / bc / "checkpoint.pt")
+
+    # ---- 3. DAgger rounds ------------------------------------------------------------------
+    if args.dagger_rounds > 0:
+        last = run / f"{args.run_name}_dag_r{args.dagger_rounds - 1}"
+        if not dagger.run_finished(last, args.dagger_iterations):
+            timed("3 dagger", lambda: dagger.main([
+                "--init", policy, "--run-name", f"{args.run_name}_dag", "--env-id", args.env_id,
+                "--rounds", str(args.dagger_rounds), "--episodes-per-round", str(args.dagger_episodes),
+                "--num-subtasks", args.dagger_subtasks, "--steps-per-subtask", str(args.steps_per_subtask),
+                "--beta", str(args.dagger_beta), "--beta-decay", str(args.dagger_beta_decay),
+                "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--out", args.out,
+                "--pretrain-iterations", str(args.dagger_iterations), "--iterations", "0", "--eval-episodes", "0",
+                "--", *model, "--lr", str(args.dagger_lr), "--lr-schedule", "cosine"]))
+        policy = str(last / "checkpoint.pt")
+        rounds = ",".join(str(Path(dagger.Args.data_dir) / f"{args.run_name}_dag" / f"round_{r}")
+                          for r in range(args.dagger_rounds))
+    else:
+        rounds = ""
+
+    # ---- 4. the memory cue's gate, in sequence mode ---------------------------------------
+    if args.cue_iterations > 0:
+        cue = f"{args.run_name}_cue"
+        if not dagger.run_finished(run / cue, args.cue_iterations):
+            timed("4 memory cue", lambda: bc_curriculum.main([
+                "--run-name", cue, *data, "--init-from", policy, "--extra-data", rounds, "--pretrain-iterations", "0",
+                "--iterations", str(args.cue_iterations), "--curriculum", "10:1.0", "--lr", "3e-4", "--ckpt-every", "5",
+                "--train-only", "goal_memory_gate", "--lr-mult", "goal_memory_gate=5"]))
+        policy = str(run / cue / "checkpoint.pt")
+
+    # ---- 5. evaluation ---------------------------------------------------------------------
+    ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
+    cells = [(k, []) for k in ks] + ([(max(ks), ["policy.memory=False"])] if ks and args.eval_memory_off else [])
+    for k, sets in cells:
+        done = [e for e in record["evals"] if e["num_subtasks"] == k and e["overrides"] == sets
+                and e["episodes"] == args.eval_episodes and e["checkpoint"] == policy]
+        if done:
+            continue
+        out = timed(f"eval {k}{' memory off' if sets else ''}", lambda: evaluate.main([
+            policy, "--env-id", args.env_id, "--num-subtasks", str(k), "--episodes", str(args.eval_episodes),
+            "--steps-per-subtask", str(args.steps_per_subtask), *[x for s in sets for x in ("--set", s)]]))
+        record["evals"].append(dict(num_subtasks=k, overrides=sets, memory=out["memory"], checkpoint=policy,
+                                    success_rate=out["success_rate"], episodes=len(out["episodes"])))
+        write_json(path, record)
+    (home / "chain.md").write_text(chain_table(args, record))
+    print((home / "chain.md").read_text())
+    return record
+
+
+if __name__ == "__main__":
+    main()
