@@ -51,8 +51,8 @@ class Args:
     dagger_lr: float = 3e-4
     cue_iterations: int = 20  # sequence passes fitting the memory cue's gate alone (0: skip)
     eval_episodes: int = 100  # per sub-task count (0: no evaluation)
-    eval_subtasks: str = "2,3"
-    eval_memory_off: bool = True  # also evaluate the largest count with the memory off
+    eval_subtasks: str = "3,2"  # in this order; 3 is the task's default
+    eval_memory_off: bool = True  # also evaluate the largest count with the memory off (right after it)
     steps_per_subtask: int = 50
     wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
     out: str = "runs/bc_curriculum"
@@ -168,7 +168,8 @@ def main(argv=None):
 
     # ---- 5. evaluation ---------------------------------------------------------------------
     ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
-    cells = [(k, []) for k in ks] + ([(max(ks), ["policy.memory=False"])] if ks and args.eval_memory_off else [])
+    off = [["policy.memory=False"]] if args.eval_memory_off else []
+    cells = [(k, sets) for k in ks for sets in [[]] + (off if k == max(ks) else [])]  # memory off right after on
     for k, sets in cells:
         done = [e for e in record["evals"] if e["num_subtasks"] == k and e["overrides"] == sets
                 and e["episodes"] == args.eval_episodes and e["checkpoint"] == policy]
