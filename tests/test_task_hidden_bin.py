@@ -7,7 +7,7 @@ from torchrl.envs.utils import check_env_specs
 
 from gm_rl.envs import make_expert
 from gm_rl.envs.experts import primitives as P
-from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_CLOSE_DELAY, LID_TOP, TOUCH_WAIT_HEIGHT, HiddenBinEnv
+from gm_rl.envs.tasks.hidden_bin import BIN_FLOOR, CUBE_HALF, LID_CLOSE_DELAY, LID_TOP, TOUCH_HEIGHT, TOUCH_WAIT_HEIGHT, HiddenBinEnv
 from gm_rl.modules.target_head import named_colour
 
 pytestmark = pytest.mark.sim
@@ -144,6 +144,42 @@ def test_touching_the_wrong_lid_fails(cached_env):
             break
     assert td["terminated"].all() and not td["success"].any()
     assert env.unwrapped._failed[0]
+
+
+def _press_lid(env, td, lid_xyz, height, steps, max_descent=1.0):
+    """Hold the closed gripper over ``lid_xyz`` [3] with the TCP ``height`` m above the lid's top,
+    descending at most ``max_descent`` of the action's range a step; returns (td, lowest TCP
+    height above the top, whether the episode ended)."""
+    yaw = P.yaw_of(td["privileged", "tcp_pose"][:, 3:])
+    lowest = float("inf")
+    for _ in range(steps):
+        tcp = td["privileged", "tcp_pose"]
+        point = lid_xyz.clone()
+        point[2] = LID_TOP + height
+        dpos = P.move_to(tcp[:, :3], point[None])
+        dpos[:, 2] = dpos[:, 2].clamp(min=-max_descent)
+        td = env.step(td.set("action", P.action(dpos, P.orient_down(tcp[:, 3:], yaw), P.CLOSED)))["next"]
+        lowest = min(lowest, float(td["privileged", "tcp_pose"][0, 2]) - LID_TOP)
+        if td["done"].any():
+            return td, lowest, True
+    return td, lowest, False
+
+
+def test_a_gripper_resting_on_the_right_lid_touches_it_and_hovering_does_not(cached_env):
+    """A slow descent onto the lid counts (pressed on, the closed fingers let the TCP come within
+    1 cm of the lid's top, below TOUCH_HEIGHT's 2.5 cm); 2 cm of air under the fingers does not.
+    (A closed-loop touch that stalled 2.6 cm above a lid had a cube caught in its fingers.)"""
+    env = cached_env(ENV_ID, "none", 64)
+    expert = make_expert(env)
+    td = _reset(env, 4, 2)
+    td = _run_expert_until(env, td, expert, lambda t: t["privileged", "lids_closed"].all(), 120)
+    right = int(td["privileged", "cube_bin"])
+    lid = td["privileged", "lid_pose"][0, right, :3]
+    td, lowest, done = _press_lid(env, td, lid, 0.045, 30)  # 4.5 cm above the top: 2 cm of air below the fingers
+    assert not done and lowest > 0.035, lowest
+    td, lowest, done = _press_lid(env, td, lid, -0.02, 40, max_descent=0.05)  # down at 5 mm a step, into the lid
+    assert done and td["success"].all(), lowest
+    assert 0.0 < lowest < TOUCH_HEIGHT, lowest
 
 
 def test_cube_dropped_in_the_wrong_bin_fails(cached_env):
