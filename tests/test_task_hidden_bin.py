@@ -146,8 +146,8 @@ def test_touching_the_wrong_lid_fails(cached_env):
     assert env.unwrapped._failed[0]
 
 
-def _press_lid(env, td, lid_xyz, height, steps, max_descent=1.0):
-    """Hold the closed gripper over ``lid_xyz`` [3] with the TCP ``height`` m above the lid's top,
+def _press_lid(env, td, lid_xyz, height, steps, max_descent=1.0, gripper=P.OPEN):
+    """Hold the gripper (open: as the expert's touch) over ``lid_xyz`` [3] with the TCP ``height`` m above the lid's top,
     descending at most ``max_descent`` of the action's range a step; returns (td, lowest TCP
     height above the top, whether the episode ended)."""
     yaw = P.yaw_of(td["privileged", "tcp_pose"][:, 3:])
@@ -158,7 +158,7 @@ def _press_lid(env, td, lid_xyz, height, steps, max_descent=1.0):
         point[2] = LID_TOP + height
         dpos = P.move_to(tcp[:, :3], point[None])
         dpos[:, 2] = dpos[:, 2].clamp(min=-max_descent)
-        td = env.step(td.set("action", P.action(dpos, P.orient_down(tcp[:, 3:], yaw), P.CLOSED)))["next"]
+        td = env.step(td.set("action", P.action(dpos, P.orient_down(tcp[:, 3:], yaw), gripper)))["next"]
         lowest = min(lowest, float(td["privileged", "tcp_pose"][0, 2]) - LID_TOP)
         if td["done"].any():
             return td, lowest, True
@@ -166,9 +166,9 @@ def _press_lid(env, td, lid_xyz, height, steps, max_descent=1.0):
 
 
 def test_a_gripper_resting_on_the_right_lid_touches_it_and_hovering_does_not(cached_env):
-    """A slow descent onto the lid counts (pressed on, the closed fingers let the TCP come within
-    1 cm of the lid's top, below TOUCH_HEIGHT's 2.5 cm); 2 cm of air under the fingers does not.
-    (A closed-loop touch that stalled 2.6 cm above a lid had a cube caught in its fingers.)"""
+    """A slow descent onto the lid with the gripper open (the expert's touch since its revision 3)
+    counts; 2 cm of air under the fingers does not. (Closed-loop touches that stalled 2.6 cm above
+    a lid had a cube caught in their closed fingers.)"""
     env = cached_env(ENV_ID, "none", 64)
     expert = make_expert(env)
     td = _reset(env, 4, 2)

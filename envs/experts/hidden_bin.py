@@ -27,7 +27,13 @@ RELEASE_XY = 0.025  # (funnel expert) release a held cube within this xy distanc
 
 def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = SAFE_HEIGHT,
           xy_tolerance: float = TOUCH_XY_TOLERANCE, funnel: bool = False):
-    """One step towards touching ``point`` [B, 3] from above (gripper closed, TCP pointing down).
+    """One step towards touching ``point`` [B, 3] from above (gripper open, TCP pointing down).
+
+    The gripper stays open, as ``pick_place`` left it. Why not closed (revision 2): a touch begins
+    right where ``pick_place`` released its cube, and fingers closing there caught the cube when the
+    release was a little off. The arm then carried it to the lid and pressed it on the lid, the
+    fingers 2.6 cm above, which is no touch (2 of the 3 failures of the expert on the encoder's
+    centroids at 3 sub-tasks, docs/RESULTS.md, session 19).
 
     Phases from the state: far in xy and low -> rise; far in xy -> travel at ``point + safe_height``;
     above the point -> descend onto it. ``funnel=True``: :func:`primitives.funnel_target` instead,
@@ -37,7 +43,7 @@ def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = S
     rot = P.orient_down(tcp_pose[..., 3:], P.grasp_yaw(tcp_pose[..., 3:], torch.zeros_like(tcp[..., 0])))
     if funnel:
         target = P.funnel_target(tcp, point, top=safe_height, dead_zone=3 * xy_tolerance)
-        return P.action(P.move_to(tcp, target), rot, P.CLOSED)
+        return P.action(P.move_to(tcp, target), rot, P.OPEN)
     col = lambda m: m.unsqueeze(-1)  # noqa: E731
     offset_xy = (point - tcp)[..., :2].norm(dim=-1)
     above = point.clone()
@@ -47,7 +53,7 @@ def touch(tcp_pose: torch.Tensor, point: torch.Tensor, *, safe_height: float = S
     rise = tcp.clone()
     rise[..., 2] = above[..., 2]
     target = torch.where(col(far), torch.where(col(low & (offset_xy > 3 * xy_tolerance)), rise, above), point)
-    return P.action(P.move_to(tcp, target), rot, P.CLOSED)
+    return P.action(P.move_to(tcp, target), rot, P.OPEN)
 
 
 @register_expert("GM-HiddenBin-v1")
@@ -66,12 +72,12 @@ class HiddenBinExpert(ScriptedExpert):
         ("privileged", "target_placed"),
     ]
 
-    revision = 2  # 2: descent funnels and the release rule (1: waypoints)
+    revision = 3  # 3: the touch keeps the gripper open; 2: descent funnels and the release rule (1: waypoints)
 
     def __init__(self, funnel: bool = True):
         super().__init__()
         self.funnel = funnel
-        self.revision = 2 if funnel else 1
+        self.revision = 3 if funnel else 1
 
     def act(self, td):
         kind = td.get(("privileged", "subtask_kind")).reshape(-1)
