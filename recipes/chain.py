@@ -49,10 +49,12 @@ class Args:
     dagger_beta_decay: float = 0.5
     dagger_iterations: int = 800  # single steps per round, on the demonstrations plus every round
     dagger_lr: float = 3e-4
+    dagger_workers: int = 2  # rollouts in parallel worker processes
     cue_iterations: int = 20  # sequence passes fitting the memory cue's gate alone (0: skip)
     eval_episodes: int = 100  # per sub-task count (0: no evaluation)
     eval_subtasks: str = "3,2"  # in this order; 3 is the task's default
     eval_memory_off: bool = True  # also evaluate the largest count with the memory off (right after it)
+    eval_workers: int = 2  # envs in worker processes (a MultiSyncCollector; 0: in this process)
     steps_per_subtask: int = 50
     wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
     out: str = "runs/bc_curriculum"
@@ -146,6 +148,7 @@ def main(argv=None):
                 "--init", policy, "--run-name", f"{args.run_name}_dag", "--env-id", args.env_id,
                 "--rounds", str(args.dagger_rounds), "--episodes-per-round", str(args.dagger_episodes),
                 "--num-subtasks", args.dagger_subtasks, "--steps-per-subtask", str(args.steps_per_subtask),
+                "--workers", str(args.dagger_workers),
                 "--beta", str(args.dagger_beta), "--beta-decay", str(args.dagger_beta_decay),
                 "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--out", args.out,
                 "--pretrain-iterations", str(args.dagger_iterations), "--iterations", "0", "--eval-episodes", "0",
@@ -177,7 +180,8 @@ def main(argv=None):
             continue
         out = timed(f"eval {k}{' memory off' if sets else ''}", lambda: evaluate.main([
             policy, "--env-id", args.env_id, "--num-subtasks", str(k), "--episodes", str(args.eval_episodes),
-            "--steps-per-subtask", str(args.steps_per_subtask), *[x for s in sets for x in ("--set", s)]]))
+            "--steps-per-subtask", str(args.steps_per_subtask), "--workers", str(args.eval_workers),
+            *[x for s in sets for x in ("--set", s)]]))
         record["evals"].append(dict(num_subtasks=k, overrides=sets, memory=out["memory"], checkpoint=policy,
                                     success_rate=out["success_rate"], episodes=len(out["episodes"])))
         write_json(path, record)
