@@ -57,6 +57,8 @@ class Args:
     eval_workers: int = 2  # envs in worker processes (a MultiSyncCollector; 0: in this process)
     steps_per_subtask: int = 50
     wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
+    demo_dir: str = "data/demos"
+    dagger_dir: str = "data/dagger"
     out: str = "runs/bc_curriculum"
     chain_dir: str = "runs/chain"
     overrides: list = field(default_factory=list)  # --set section.field=value, after the profile's
@@ -121,11 +123,12 @@ def main(argv=None):
     model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb",
              *[x for o in args.overrides for x in ("--set", o)]]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
-            "--out", args.out, "--eval-episodes", "0", *model]
+            "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]
     run = Path(args.out)
 
     # ---- 1. demonstrations -------------------------------------------------------------------
-    fake = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks])
+    fake = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
+                                     "--demo-dir", args.demo_dir])
     root = bc_curriculum.dataset_root(fake, args.env_id)
     timed("1 demonstrations", lambda: collect_demos(root, args.env_id, args.demos,
                                                     num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
@@ -150,11 +153,12 @@ def main(argv=None):
                 "--num-subtasks", args.dagger_subtasks, "--steps-per-subtask", str(args.steps_per_subtask),
                 "--workers", str(args.dagger_workers),
                 "--beta", str(args.dagger_beta), "--beta-decay", str(args.dagger_beta_decay),
-                "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--out", args.out,
+                "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks, "--demo-dir", args.demo_dir,
+                "--data-dir", args.dagger_dir, "--out", args.out,
                 "--pretrain-iterations", str(args.dagger_iterations), "--iterations", "0", "--eval-episodes", "0",
                 "--", *model, "--lr", str(args.dagger_lr), "--lr-schedule", "cosine"]))
         policy = str(last / "checkpoint.pt")
-        rounds = ",".join(str(Path(dagger.Args.data_dir) / f"{args.run_name}_dag" / f"round_{r}")
+        rounds = ",".join(str(Path(args.dagger_dir) / f"{args.run_name}_dag" / f"round_{r}")
                           for r in range(args.dagger_rounds))
     else:
         rounds = ""

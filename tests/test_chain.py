@@ -1,0 +1,42 @@
+"""recipes/chain.py end to end on the real simulator, at smoke size (slow: about 3 minutes)."""
+import json
+import sys
+
+import pytest
+
+sys.path.insert(0, "recipes")
+
+
+@pytest.mark.slow
+def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
+    import chain
+
+    argv = ["--run-name", "smoke", "--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0",
+            "--bc-iterations", "2", "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-subtasks", "2",
+            "--dagger-iterations", "2", "--dagger-workers", "1", "--cue-iterations", "1", "--eval-episodes", "1",
+            "--eval-subtasks", "2", "--eval-workers", "0", "--steps-per-subtask", "15",
+            "--demo-dir", str(tmp_path / "demos"), "--dagger-dir", str(tmp_path / "dagger"),
+            "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain")]
+    record = chain.main(argv)
+    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "eval 2", "eval 2 memory off"]
+    assert list(record["seconds"]) == stages
+    assert [(e["num_subtasks"], e["memory"], e["episodes"]) for e in record["evals"]] == [(2, True, 1), (2, False, 1)]
+    assert all(e["checkpoint"].endswith("smoke_cue/checkpoint.pt") for e in record["evals"])
+    config = json.loads((tmp_path / "runs" / "smoke_bc" / "config.json").read_text())["config"]
+    assert config["policy"]["prior_form"] == "primitives"  # the profile reached the training recipe
+    assert (tmp_path / "dagger" / "smoke_dag" / "round_0").is_dir()
+    assert "| 2 | off |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+
+    before = dict(record["seconds"])
+    again = chain.main(argv)  # everything finished: only the (instant) demonstration check runs again
+    assert again["evals"] == record["evals"]
+    assert {k: v for k, v in again["seconds"].items() if k != "1 demonstrations"} == \
+        {k: v for k, v in before.items() if k != "1 demonstrations"}
+
+
+def test_unknown_profile_fails_before_any_work(tmp_path):
+    import chain
+
+    with pytest.raises(KeyError, match="hiddenbin"):
+        chain.main(["--profile", "nope", "--chain-dir", str(tmp_path)])
+    assert not (tmp_path / "hb_chain").exists()
