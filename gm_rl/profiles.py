@@ -5,7 +5,7 @@ the recipe's CPU defaults and before their own ``--set`` flags, so a ``--set`` s
 
     bash scripts/gm python recipes/bc_curriculum.py --profile hiddenbin --set policy.memory=False
 
-Why: by session 18 the best `GM-HiddenBin-v1` policy took 22 overrides collected over six
+Why: by session 18 the best `GM-HiddenBin-v1` policy took 21 overrides collected over seven
 sessions, spelled in ``docs/RESULTS.md`` as shell variables defined sections apart. A name keeps
 the measured configuration one flag away. Each entry says where it was measured; every switch is
 off by default in ``gm_rl.config``, so a profile never changes what the presets mean.
