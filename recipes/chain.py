@@ -88,10 +88,11 @@ def chain_table(args: Args, record: dict) -> str:
     lines = [f"# Chain `{args.run_name}` on `{args.env_id}`", "", "| stage | minutes |", "|---|---|"]
     lines += [f"| {stage} | {sec / 60:.1f} |" for stage, sec in record["seconds"].items()]
     lines += [f"| **training total** | **{record['training_minutes']:.1f}** |", "",
-              "| sub-tasks | memory | success | episodes |", "|---|---|---|---|"]
+              "| sub-tasks | memory | success | episodes | failed early | timed out |", "|---|---|---|---|---|---|"]
     for row in record["evals"]:
+        ends = row.get("outcomes", {})
         lines.append(f"| {row['num_subtasks']} | {'on' if row['memory'] else 'off'} | {100 * row['success_rate']:.0f}% "
-                     f"| {row['episodes']} |")
+                     f"| {row['episodes']} | {ends.get('failed early', '')} | {ends.get('timed out', '')} |")
     return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py " + " ".join(sys.argv[1:]) + "`", ""])
 
 
@@ -187,7 +188,8 @@ def main(argv=None):
             "--steps-per-subtask", str(args.steps_per_subtask), "--workers", str(args.eval_workers),
             *[x for s in sets for x in ("--set", s)]]))
         record["evals"].append(dict(num_subtasks=k, overrides=sets, memory=out["memory"], checkpoint=policy,
-                                    success_rate=out["success_rate"], episodes=len(out["episodes"])))
+                                    success_rate=out["success_rate"], episodes=len(out["episodes"]),
+                                    outcomes=out["outcomes"]))
         write_json(path, record)
     (home / "chain.md").write_text(chain_table(args, record))
     print((home / "chain.md").read_text())

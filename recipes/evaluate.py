@@ -42,6 +42,19 @@ def default_out(checkpoint: str, env_id: str, num_subtasks: int, overrides) -> P
     return Path(checkpoint).parent / ("_".join(parts) + ".json")
 
 
+def outcome_counts(episodes: list, step_limit: int) -> dict:
+    """How the episodes ended, from their records: succeeded, failed early (a failure condition ended
+    the episode before the step limit, e.g. the wrong lid touched) or timed out, and how many ended
+    with each number of sub-tasks done (``subtasks_done``)."""
+    done = {}
+    for e in episodes:
+        done[e.get("subtasks_done")] = done.get(e.get("subtasks_done"), 0) + 1
+    return {"succeeded": sum(e["success"] for e in episodes),
+            "failed early": sum(not e["success"] and e["length"] < step_limit for e in episodes),
+            "timed out": sum(not e["success"] and e["length"] >= step_limit for e in episodes),
+            "sub-tasks done": {str(k): n for k, n in sorted(done.items(), key=lambda kv: (kv[0] is None, kv[0] or 0))}}
+
+
 def main(argv=None):
     args = parse_args(argv)
     import torch
@@ -60,13 +73,15 @@ def main(argv=None):
     out = evaluate(policy, factory, args.episodes, workers=args.workers)
     out.update(checkpoint=str(args.checkpoint), iteration=state.get("iteration"), env_id=args.env_id,
                num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
-               memory=cfg.policy.memory, overrides=args.overrides)
+               memory=cfg.policy.memory, overrides=args.overrides,
+               outcomes=outcome_counts(out["episodes"], args.steps_per_subtask * args.num_subtasks))
     path = Path(args.out) if args.out else default_out(args.checkpoint, args.env_id, args.num_subtasks, args.overrides)
     tmp = path.with_name(f".{path.name}.tmp")  # atomic: a killed run leaves no half-written result
     tmp.write_text(json.dumps(out, indent=1))
     os.replace(tmp, path)
     print(f"| {args.env_id} | {args.num_subtasks} | memory {'on' if cfg.policy.memory else 'off'} | "
           f"{100 * out['success_rate']:.0f}% | {len(out['episodes'])} episodes | iteration {out['iteration']} |")
+    print("outcomes:", json.dumps(out["outcomes"]))
     print(f"written {path}")
     return out
 

@@ -14,3 +14,10 @@ def test_an_evaluation_with_overrides_does_not_overwrite_the_plain_one():
     assert off == Path("runs/x/eval_GM-HiddenBin-v1_2_policy.memory=False.json")
     odd = evaluate_recipe.default_out("c.pt", "E", 3, ["a.b=x/y z"])
     assert "/" not in odd.name and " " not in odd.name
+
+
+def test_outcome_counts_split_failures_by_how_they_ended():
+    episodes = [dict(success=True, length=80, subtasks_done=3), dict(success=False, length=150, subtasks_done=2),
+                dict(success=False, length=97, subtasks_done=2), dict(success=False, length=150, subtasks_done=0)]
+    assert evaluate_recipe.outcome_counts(episodes, 150) == {
+        "succeeded": 1, "failed early": 1, "timed out": 2, "sub-tasks done": {"0": 1, "2": 2, "3": 1}}
