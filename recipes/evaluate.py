@@ -44,15 +44,16 @@ def default_out(checkpoint: str, env_id: str, num_subtasks: int, overrides) -> P
 
 def outcome_counts(episodes: list, step_limit: int) -> dict:
     """How the episodes ended, from their records: succeeded, failed early (a failure condition ended
-    the episode before the step limit, e.g. the wrong lid touched) or timed out, and how many ended
-    with each number of sub-tasks done (``subtasks_done``)."""
-    done = {}
-    for e in episodes:
-        done[e.get("subtasks_done")] = done.get(e.get("subtasks_done"), 0) + 1
-    return {"succeeded": sum(e["success"] for e in episodes),
-            "failed early": sum(not e["success"] and e["length"] < step_limit for e in episodes),
-            "timed out": sum(not e["success"] and e["length"] >= step_limit for e in episodes),
-            "sub-tasks done": {str(k): n for k, n in sorted(done.items(), key=lambda kv: (kv[0] is None, kv[0] or 0))}}
+    the episode before the step limit, e.g. the wrong lid touched) or timed out, and the failures
+    per sub-task they ended in (``subtasks_done``, the 0-based index of the sub-task under way)."""
+    failed = [e for e in episodes if not e["success"]]
+    where = {}
+    for e in failed:
+        where[e.get("subtasks_done")] = where.get(e.get("subtasks_done"), 0) + 1
+    return {"succeeded": len(episodes) - len(failed),
+            "failed early": sum(e["length"] < step_limit for e in failed),
+            "timed out": sum(e["length"] >= step_limit for e in failed),
+            "failures by sub-task": {str(k): n for k, n in sorted(where.items(), key=lambda kv: (kv[0] is None, kv[0] or 0))}}
 
 
 def main(argv=None):

@@ -20,4 +20,4 @@ def test_outcome_counts_split_failures_by_how_they_ended():
     episodes = [dict(success=True, length=80, subtasks_done=3), dict(success=False, length=150, subtasks_done=2),
                 dict(success=False, length=97, subtasks_done=2), dict(success=False, length=150, subtasks_done=0)]
     assert evaluate_recipe.outcome_counts(episodes, 150) == {
-        "succeeded": 1, "failed early": 1, "timed out": 2, "sub-tasks done": {"0": 1, "2": 2, "3": 1}}
+        "succeeded": 1, "failed early": 1, "timed out": 2, "failures by sub-task": {"0": 1, "2": 2}}
