@@ -183,7 +183,7 @@ def main(argv=None):
                 and e["episodes"] == args.eval_episodes and e["checkpoint"] == policy]
         if done:
             continue
-        out = timed(f"eval {k}{' memory off' if sets else ''}", lambda: evaluate.main([
+        out = timed(f"eval {k}{' memory off' if sets else ''} x{args.eval_episodes}", lambda: evaluate.main([
             policy, "--env-id", args.env_id, "--num-subtasks", str(k), "--episodes", str(args.eval_episodes),
             "--steps-per-subtask", str(args.steps_per_subtask), "--workers", str(args.eval_workers),
             *[x for s in sets for x in ("--set", s)]]))

@@ -18,7 +18,7 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
             "--demo-dir", str(tmp_path / "demos"), "--dagger-dir", str(tmp_path / "dagger"),
             "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain")]
     record = chain.main(argv)
-    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "eval 2", "eval 2 memory off"]
+    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "eval 2 x1", "eval 2 memory off x1"]
     assert list(record["seconds"]) == stages
     assert [(e["num_subtasks"], e["memory"], e["episodes"]) for e in record["evals"]] == [(2, True, 1), (2, False, 1)]
     assert all(e["checkpoint"].endswith("smoke_cue/checkpoint.pt") for e in record["evals"])
