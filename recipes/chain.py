@@ -128,12 +128,12 @@ def main(argv=None):
     run = Path(args.out)
 
     # ---- 1. demonstrations -------------------------------------------------------------------
-    fake = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
-                                     "--demo-dir", args.demo_dir])
-    root = bc_curriculum.dataset_root(fake, args.env_id)
+    layout = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
+                                       "--demo-dir", args.demo_dir])
+    root = bc_curriculum.dataset_root(layout, args.env_id)  # the training recipe's dataset path
     timed("1 demonstrations", lambda: collect_demos(root, args.env_id, args.demos,
                                                     num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],
-                                                    cameras=fake.cameras, image_size=fake.image_size,
+                                                    cameras=layout.cameras, image_size=layout.image_size,
                                                     workers=args.demo_workers))
 
     # ---- 2. behaviour cloning from scratch -------------------------------------------------
