@@ -19,6 +19,11 @@ The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summe
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates. Every training stage gets ``--profile``'s overrides
 (``gm_rl/profiles.py``) and ``--set``'s after them.
+
+A rerun with a larger budget continues the chain: ``--dagger-rounds 4`` after 3 trains round 3
+only. A finished memory-cue run that started from another checkpoint or other rounds is moved
+aside to ``<run>.superseded-<i>`` (nothing is deleted) and fitted again, its minutes leave the
+total, and an evaluation counts as done only for the checkpoint's current bytes (its sha256).
 """
 from __future__ import annotations
 
@@ -83,16 +88,39 @@ def write_json(path: Path, obj) -> None:
     os.replace(tmp, path)
 
 
-def chain_table(args: Args, record: dict) -> str:
-    """chain.md: the stages' minutes, then one row per evaluation."""
+def superseded(run: Path, wanted: dict) -> bool:
+    """Move training run ``run`` aside when its recorded arguments (config.json) differ from
+    ``wanted`` (e.g. ``init_from``): a finished run from another start must not be reused."""
+    config = run / "config.json"
+    if not config.exists():
+        return False
+    had = json.loads(config.read_text())["args"]
+    changed = {k: (had.get(k), v) for k, v in wanted.items() if had.get(k) != v}
+    if not changed:
+        return False
+    i = 0
+    while run.with_name(f"{run.name}.superseded-{i}").exists():
+        i += 1
+    aside = run.with_name(f"{run.name}.superseded-{i}")
+    os.replace(run, aside)
+    print(f"{run} started from other inputs {changed} (recorded, wanted): moved to {aside}")
+    return True
+
+
+def chain_table(args: Args, record: dict, sha: str = "") -> str:
+    """chain.md: the stages' minutes, then one row per evaluation of the final checkpoint (bytes
+    ``sha``; evaluations of superseded checkpoints stay in chain.json only)."""
     lines = [f"# Chain `{args.run_name}` on `{args.env_id}`", "", "| stage | minutes |", "|---|---|"]
     lines += [f"| {stage} | {sec / 60:.1f} |" for stage, sec in record["seconds"].items()]
     lines += [f"| **training total** | **{record['training_minutes']:.1f}** |", "",
               "| sub-tasks | memory | success | episodes | failed early | timed out |", "|---|---|---|---|---|---|"]
-    for row in record["evals"]:
+    rows = [row for row in record["evals"] if not sha or row.get("sha256") == sha]
+    for row in rows:
         ends = row.get("outcomes", {})
         lines.append(f"| {row['num_subtasks']} | {'on' if row['memory'] else 'off'} | {100 * row['success_rate']:.0f}% "
                      f"| {row['episodes']} | {ends.get('failed early', '')} | {ends.get('timed out', '')} |")
+    earlier = len(record["evals"]) - len(rows)
+    lines += ["", f"({earlier} evaluations of superseded checkpoints: chain.json)"] if earlier else []
     return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py " + " ".join(sys.argv[1:]) + "`", ""])
 
 
@@ -102,6 +130,7 @@ def main(argv=None):
     import bc_curriculum
     import dagger
     import evaluate
+    from gm_rl.checkpoint import sha256_file
     from gm_rl.data import collect_demos
     from gm_rl.profiles import profile_overrides
 
@@ -167,6 +196,8 @@ def main(argv=None):
     # ---- 4. the memory cue's gate, in sequence mode ---------------------------------------
     if args.cue_iterations > 0:
         cue = f"{args.run_name}_cue"
+        if superseded(run / cue, dict(init_from=policy, extra_data=rounds)):
+            record["seconds"].pop("4 memory cue", None)
         if not dagger.run_finished(run / cue, args.cue_iterations):
             timed("4 memory cue", lambda: bc_curriculum.main([
                 "--run-name", cue, *data, "--init-from", policy, "--extra-data", rounds, "--pretrain-iterations", "0",
@@ -175,23 +206,24 @@ def main(argv=None):
         policy = str(run / cue / "checkpoint.pt")
 
     # ---- 5. evaluation ---------------------------------------------------------------------
+    sha = sha256_file(policy)
     ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
     off = [["policy.memory=False"]] if args.eval_memory_off else []
     cells = [(k, sets) for k in ks for sets in [[]] + (off if k == max(ks) else [])]  # memory off right after on
     for k, sets in cells:
         done = [e for e in record["evals"] if e["num_subtasks"] == k and e["overrides"] == sets
-                and e["episodes"] == args.eval_episodes and e["checkpoint"] == policy]
+                and e["episodes"] == args.eval_episodes and e.get("sha256") == sha]
         if done:
             continue
         out = timed(f"eval {k}{' memory off' if sets else ''} x{args.eval_episodes}", lambda: evaluate.main([
             policy, "--env-id", args.env_id, "--num-subtasks", str(k), "--episodes", str(args.eval_episodes),
             "--steps-per-subtask", str(args.steps_per_subtask), "--workers", str(args.eval_workers),
             *[x for s in sets for x in ("--set", s)]]))
-        record["evals"].append(dict(num_subtasks=k, overrides=sets, memory=out["memory"], checkpoint=policy,
+        record["evals"].append(dict(num_subtasks=k, overrides=sets, memory=out["memory"], checkpoint=policy, sha256=sha,
                                     success_rate=out["success_rate"], episodes=len(out["episodes"]),
                                     outcomes=out["outcomes"]))
         write_json(path, record)
-    (home / "chain.md").write_text(chain_table(args, record))
+    (home / "chain.md").write_text(chain_table(args, record, sha))
     print((home / "chain.md").read_text())
     return record
 

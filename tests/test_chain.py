@@ -33,6 +33,27 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert {k: v for k, v in again["seconds"].items() if k != "1 demonstrations"} == \
         {k: v for k, v in before.items() if k != "1 demonstrations"}
 
+    more = chain.main([*argv, "--dagger-rounds", "2"])  # a larger budget continues the chain
+    assert (tmp_path / "runs" / "smoke_dag_r1" / "metrics.csv").exists()
+    assert (tmp_path / "runs" / "smoke_cue.superseded-0").is_dir()  # the cue of round 0, kept aside
+    cue = json.loads((tmp_path / "runs" / "smoke_cue" / "config.json").read_text())["args"]
+    assert cue["init_from"].endswith("smoke_dag_r1/checkpoint.pt") and cue["extra_data"].endswith("round_1")
+    assert len(more["evals"]) == 4 and more["evals"][2]["sha256"] != more["evals"][0]["sha256"]
+    assert "(2 evaluations of superseded checkpoints" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+
+
+def test_a_run_from_other_inputs_is_moved_aside_and_one_from_the_same_is_kept(tmp_path):
+    import chain
+
+    run = tmp_path / "hb_cue"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"args": {"init_from": "a/checkpoint.pt", "extra_data": "r0"}}))
+    assert not chain.superseded(run, dict(init_from="a/checkpoint.pt", extra_data="r0"))
+    assert run.is_dir()
+    assert chain.superseded(run, dict(init_from="b/checkpoint.pt", extra_data="r0"))
+    assert not run.exists() and (tmp_path / "hb_cue.superseded-0" / "config.json").exists()
+    assert not chain.superseded(run, dict(init_from="b/checkpoint.pt"))  # nothing there: nothing to move
+
 
 def test_unknown_profile_fails_before_any_work(tmp_path):
     import chain
