@@ -20,6 +20,7 @@ from gm_rl.memory import (
     object_centroid_of_slots,
     prune,
     quat_to_rotmat,
+    retired_slots,
     soft_aggregate,
     soft_displacement,
     surface_displacement,
@@ -371,6 +372,19 @@ def test_prune_frees_and_resets(spec):
     assert num_live(out).tolist() == [4, 6]
     check_memory(out, spec)
     assert memory_specs(spec, B).is_in(out)
+
+
+def test_retired_slots_are_the_pruned_and_the_reused_ones(spec):
+    mem, _ = insert(empty_memory(spec, B), make_new(6), t=2, subtask=0)
+    mem["existence"] = torch.tensor([[0.05, 0.5, 0.05, 0.5, 0.5, 0.5, 0, 0], [0.5] * 6 + [0, 0]])
+    pruned, _ = prune(mem, threshold=0.1)
+    assert retired_slots(mem, pruned).tolist() == [[True, False, True] + [False] * 5, [False] * 8]
+    # the next write reuses a freed slot: the Gaussian that was there is still gone
+    after, _ = insert(pruned, make_new(1), t=3, subtask=0)
+    assert int(after["valid"][0].sum()) == 5 and int(after["valid"][1].sum()) == 7
+    gone = retired_slots(mem, after)
+    assert gone[0].tolist() == [True, False, True] + [False] * 5 and not gone[1].any()
+    assert not retired_slots(after, after).any()
 
 
 def test_cap_keeps_highest_existence(spec):

@@ -35,6 +35,7 @@ __all__ = [
     "update_positions",
     "update_existence",
     "prune",
+    "retired_slots",
     "cap",
     "object_groups",
     "gather_objects",
@@ -591,6 +592,17 @@ def prune(memory: TensorDictBase, threshold: float = 0.1) -> Tuple[TensorDictBas
     keep = (memory.get("existence").detach() >= threshold) & _finite_slots(memory)  # NaN >= t is False
     freed = valid & ~keep
     return reset_slots(memory, freed), freed.sum(-1)
+
+
+def retired_slots(before: TensorDictBase, after: TensorDictBase) -> torch.Tensor:
+    """The Gaussians of ``before`` that ``after`` no longer holds: bool [*B, N].
+
+    A slot retires when it was valid and is now free, or now holds another Gaussian (an insert
+    reused the slot a prune freed in the same write: its ``t_created`` changed). Used to keep what a
+    write removed, e.g. where a moved body used to be (``recipes/ghost_probe.py``)."""
+    was = before.get("valid")
+    gone = ~after.get("valid") | (after.get("t_created") != before.get("t_created"))
+    return was & gone
 
 
 def cap(memory: TensorDictBase, max_live: int) -> Tuple[TensorDictBase, torch.Tensor]:
