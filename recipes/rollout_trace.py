@@ -52,6 +52,7 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
             t=t, subtask=int(td.get(("task", "subtask")).reshape(-1)[0]), tau=int(td.get(SUBTASK, td.get(("task", "subtask"))).reshape(-1)[0]),
             action=td.get("action").reshape(-1).tolist(), expert=label.reshape(-1).tolist(),
             grasped=bool(td.get(("privileged", "is_grasped")).reshape(-1)[0]),
+            p_complete=float(torch.sigmoid(td.get(("policy", "completion_logit"))).reshape(-1)[0]),
             offset_true=truth.reshape(-1).tolist(),
             offset_pred=None if pred is None else pred.reshape(-1).tolist(),
         )
@@ -70,7 +71,8 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
 def format_row(r: dict) -> str:
     fmt = lambda v: "[" + " ".join(f"{x:+.2f}" for x in v) + "]"  # noqa: E731
     line = (f"t={r['t']:3d} sub {r['subtask']}/{r['tau']} grasp {int(r['grasped'])} "
-            f"pos {fmt(r['action'][:3])} vs {fmt(r['expert'][:3])}  g {r['action'][6]:+.1f}/{r['expert'][6]:+.1f}")
+            f"pos {fmt(r['action'][:3])} vs {fmt(r['expert'][:3])}  g {r['action'][6]:+.1f}/{r['expert'][6]:+.1f}"
+            f"  p_done {r['p_complete']:.2f}")
     if r["offset_pred"] is not None:
         err = torch.tensor(r["offset_pred"]) - torch.tensor(r["offset_true"])
         line += f"  ptr err obj {err[:3].norm() * 10:4.1f} cm goal {err[3:].norm() * 10:4.1f} cm"
