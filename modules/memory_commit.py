@@ -4,7 +4,8 @@ UMA update").
 ``GaussianMemory`` computes the written memory every step (UMA runs anyway for the read stream);
 this module, placed after the completion head, keeps it where a write is due and the old memory
 elsewhere: every ``write_every`` steps (k), and at a sub-task completion event, predicted by the
-completion head (``source="predicted"``) or the env's ground truth (``source="env"``). With
+completion head (``source="predicted"``, at the probability ``threshold``, as ``SubtaskTracker``) or
+the env's ground truth (``source="env"``). With
 ``enabled=False`` (the "w/o memory" baseline) nothing lands: the memory stays empty, so UMA only
 sees the current frame.
 
@@ -28,8 +29,12 @@ def write_due(step_count: torch.Tensor, event: torch.Tensor, every: int) -> torc
 
 
 class MemoryCommit(TensorDictModuleBase):
-    def __init__(self, memory_keys: list, every: int = 1, source: str = "predicted", enabled: bool = True):
+    def __init__(self, memory_keys: list, every: int = 1, source: str = "predicted", enabled: bool = True,
+                 threshold: float = 0.5):
         super().__init__()
+        from gm_rl.modules.subtask_tracker import completion_logit_threshold
+
+        self.logit_threshold = completion_logit_threshold(threshold)
         if source not in ("predicted", "env"):
             raise ValueError(f"PolicyConfig.completion_source must be 'predicted' or 'env', got {source!r}")
         if every < 1:
@@ -41,7 +46,7 @@ class MemoryCommit(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         event = tensordict.get(self.event_key).reshape(-1)
-        event = event > 0 if self.source == "predicted" else event.bool()
+        event = event > self.logit_threshold if self.source == "predicted" else event.bool()
         step = tensordict.get("step_count").reshape(-1).long()
         write = write_due(step, event, self.every) & self.enabled
         written, old = tensordict.get(("next", "memory")), tensordict.get("memory")

@@ -15,8 +15,16 @@ tau never passes the last sub-task (``num_subtasks - 1``), as the env's own inde
 instruction list's length is known to the policy, and past its end tau would index a sub-task no
 training step has shown (a head that fired again during the last sub-task sent tau to 5-8 at 2
 sub-tasks, docs/RESULTS.md, session 13).
+
+``threshold`` (``PolicyConfig.completion_threshold``) is the probability above which the head's
+output counts as a completion; 0.5, the paper's binary signal, by default. Why another value can be
+right (docs/RESULTS.md, session 20): traced at 3 sub-tasks on validation seeds, the head fired early
+in the second ``pick_place`` in 4 of 7 episodes, each time at p = 0.59-0.73 while the gripper was
+still hovering over the cube, where every true completion fired at p > 0.99.
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDictBase
@@ -25,12 +33,24 @@ from tensordict.nn import TensorDictModuleBase
 from gm_rl.modules.gaussian_memory import COMPLETED, SUBTASK
 
 
+def completion_logit_threshold(threshold: float) -> float:
+    """The logit above which a completion counts, for a probability ``threshold`` in (0, 1)."""
+    if not 0.0 < float(threshold) < 1.0:
+        raise ValueError(f"PolicyConfig.completion_threshold must be a probability in (0, 1), got {threshold!r}")
+    return math.log(threshold / (1.0 - threshold))
+
+
 class SubtaskTracker(TensorDictModuleBase):
     in_keys = [SUBTASK, COMPLETED, ("policy", "completion_logit")]
     out_keys = [("next", *SUBTASK), ("next", *COMPLETED)]
 
+    def __init__(self, threshold: float = 0.5):
+        super().__init__()
+        self.threshold = float(threshold)
+        self.logit_threshold = completion_logit_threshold(threshold)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        fired = tensordict.get(("policy", "completion_logit")) > 0
+        fired = tensordict.get(("policy", "completion_logit")) > self.logit_threshold
         rising = fired & ~tensordict.get(COMPLETED).bool()
         tau = tensordict.get(SUBTASK) + rising.long()
         count = tensordict.get(("task", "num_subtasks"), None)

@@ -574,6 +574,30 @@ def test_subtask_tracker_counts_rising_edges():
     assert taus == [1, 1, 1, 1, 1]
 
 
+def test_a_completion_threshold_ignores_a_hesitant_head():
+    import math
+
+    from gm_rl.modules.memory_commit import MemoryCommit
+    from gm_rl.modules.subtask_tracker import SubtaskTracker
+
+    logit = lambda p: math.log(p / (1 - p))  # noqa: E731
+    tracker, tau, prev, taus = SubtaskTracker(0.9), torch.zeros(1, 1, dtype=torch.int64), torch.zeros(1, 1, dtype=torch.bool), []
+    for p in [0.6, 0.73, 0.2, 0.995, 0.4]:
+        td = TensorDict({"policy": {"subtask": tau, "completed": prev, "completion_logit": torch.tensor([[logit(p)]])}}, [1])
+        td = tracker(td)
+        tau, prev = td["next", "policy", "subtask"], td["next", "policy", "completed"]
+        taus.append(tau.item())
+    assert taus == [0, 0, 0, 1, 1]  # the early, hesitant fires (p 0.6-0.73) no longer move tau
+    policy = make_policy(get_config("tiny").replace(**{"policy.completion_threshold": 0.9}))
+    assert find_module(policy, SubtaskTracker).threshold == 0.9
+    assert find_module(policy, MemoryCommit).logit_threshold == pytest.approx(logit(0.9))
+    for bad in (0.0, 1.0, 1.5):
+        with pytest.raises(ValueError, match="completion_threshold"):
+            SubtaskTracker(bad)
+        with pytest.raises(ValueError, match="completion_threshold"):
+            MemoryCommit([("memory", "mean")], threshold=bad)
+
+
 def test_a_stored_config_that_predates_a_field_gets_its_legacy_value():
     from gm_rl.modules.target_head import TargetHead
 
