@@ -14,7 +14,8 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     threaded through whole episodes (run ``<run-name>_cue``; session 17: the gate is trained only
     by the goal's loss in sequence mode);
 (5) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
-    and with the memory off at the largest count (issue 5's contrast).
+    and with the memory off at the largest count (issue 5's contrast); ``--eval-set`` overrides
+    apply to these only (an inference setting such as ``policy.completion_threshold=0.99``).
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates. Every training stage gets ``--profile``'s overrides
@@ -60,6 +61,7 @@ class Args:
     eval_subtasks: str = "3,2"  # in this order; 3 is the task's default
     eval_memory_off: bool = True  # also evaluate the largest count with the memory off (right after it)
     eval_workers: int = 2  # envs in worker processes (a MultiSyncCollector; 0: in this process)
+    eval_overrides: list = field(default_factory=list)  # --eval-set section.field=value: the evaluations' only (e.g. an inference threshold)
     steps_per_subtask: int = 50
     wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
     demo_dir: str = "data/demos"
@@ -73,8 +75,9 @@ def parse_args(argv=None) -> Args:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for name, value in asdict(Args()).items():
         flag = "--" + name.replace("_", "-")
-        if name == "overrides":
-            p.add_argument("--set", dest=name, action="append", default=[], metavar="SECTION.FIELD=VALUE")
+        if name in ("overrides", "eval_overrides"):
+            flag = "--set" if name == "overrides" else "--eval-set"
+            p.add_argument(flag, dest=name, action="append", default=[], metavar="SECTION.FIELD=VALUE")
         elif isinstance(value, bool):
             p.add_argument(flag, default=value, action=argparse.BooleanOptionalAction)
         else:
@@ -113,11 +116,13 @@ def chain_table(args: Args, record: dict, sha: str = "") -> str:
     lines = [f"# Chain `{args.run_name}` on `{args.env_id}`", "", "| stage | minutes |", "|---|---|"]
     lines += [f"| {stage} | {sec / 60:.1f} |" for stage, sec in record["seconds"].items()]
     lines += [f"| **training total** | **{record['training_minutes']:.1f}** |", "",
-              "| sub-tasks | memory | success | episodes | failed early | timed out |", "|---|---|---|---|---|---|"]
+              "| sub-tasks | memory | evaluation overrides | success | episodes | failed early | timed out |",
+              "|---|---|---|---|---|---|---|"]
     rows = [row for row in record["evals"] if not sha or row.get("sha256") == sha]
     for row in rows:
         ends = row.get("outcomes", {})
-        lines.append(f"| {row['num_subtasks']} | {'on' if row['memory'] else 'off'} | {100 * row['success_rate']:.0f}% "
+        sets = " ".join(f"`{o}`" for o in row["overrides"] if o != "policy.memory=False") or "-"
+        lines.append(f"| {row['num_subtasks']} | {'on' if row['memory'] else 'off'} | {sets} | {100 * row['success_rate']:.0f}% "
                      f"| {row['episodes']} | {ends.get('failed early', '')} | {ends.get('timed out', '')} |")
     earlier = len(record["evals"]) - len(rows)
     lines += ["", f"({earlier} evaluations of superseded checkpoints: chain.json)"] if earlier else []
@@ -208,14 +213,16 @@ def main(argv=None):
     # ---- 5. evaluation ---------------------------------------------------------------------
     sha = sha256_file(policy)
     ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
-    off = [["policy.memory=False"]] if args.eval_memory_off else []
-    cells = [(k, sets) for k in ks for sets in [[]] + (off if k == max(ks) else [])]  # memory off right after on
+    on = list(args.eval_overrides)
+    off = [on + ["policy.memory=False"]] if args.eval_memory_off else []
+    cells = [(k, sets) for k in ks for sets in [on] + (off if k == max(ks) else [])]  # memory off right after on
     for k, sets in cells:
         done = [e for e in record["evals"] if e["num_subtasks"] == k and e["overrides"] == sets
                 and e["episodes"] == args.eval_episodes and e.get("sha256") == sha]
         if done:
             continue
-        out = timed(f"eval {k}{' memory off' if sets else ''} x{args.eval_episodes}", lambda: evaluate.main([
+        label = f"eval {k}{' memory off' if 'policy.memory=False' in sets else ''}{''.join(' ' + o for o in on)} x{args.eval_episodes}"
+        out = timed(label, lambda: evaluate.main([
             policy, "--env-id", args.env_id, "--num-subtasks", str(k), "--episodes", str(args.eval_episodes),
             "--steps-per-subtask", str(args.steps_per_subtask), "--workers", str(args.eval_workers),
             *[x for s in sets for x in ("--set", s)]]))

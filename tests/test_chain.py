@@ -41,6 +41,12 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert len(more["evals"]) == 4 and more["evals"][2]["sha256"] != more["evals"][0]["sha256"]
     assert "(2 evaluations of superseded checkpoints" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
 
+    tuned = chain.main([*argv, "--dagger-rounds", "2", "--eval-set", "policy.completion_threshold=0.9"])  # evaluations only
+    assert [e["overrides"] for e in tuned["evals"][4:]] == [["policy.completion_threshold=0.9"],
+                                                           ["policy.completion_threshold=0.9", "policy.memory=False"]]
+    assert "eval 2 memory off policy.completion_threshold=0.9 x1" in tuned["seconds"]
+    assert "| 2 | off | `policy.completion_threshold=0.9` |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+
 
 def test_a_run_from_other_inputs_is_moved_aside_and_one_from_the_same_is_kept(tmp_path):
     import chain
