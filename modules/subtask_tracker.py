@@ -18,9 +18,11 @@ sub-tasks, docs/RESULTS.md, session 13).
 
 ``threshold`` (``PolicyConfig.completion_threshold``) is the probability above which the head's
 output counts as a completion; 0.5, the paper's binary signal, by default. Why another value can be
-right (docs/RESULTS.md, session 20): traced at 3 sub-tasks on validation seeds, the head fired early
-in the second ``pick_place`` in 4 of 7 episodes, each time at p = 0.59-0.73 while the gripper was
-still hovering over the cube, where every true completion fired at p > 0.99.
+right (docs/RESULTS.md, session 20): traced at 3 sub-tasks on 12 validation seeds, the head fired
+early in the second ``pick_place`` in 8 episodes, 7 of them at p = 0.55-0.78 while the gripper was
+still trying to grasp the cube; the true completions fired at p > 0.999 but for one at 0.89 (and
+one at 0.495, followed by a fire). On 100 evaluation episodes 0.85 cut the early completions from
+20 to 12 and scored 75% against 71%, within the noise.
 """
 from __future__ import annotations
 

@@ -15,7 +15,7 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     by the goal's loss in sequence mode);
 (5) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
     and with the memory off at the largest count (issue 5's contrast); ``--eval-set`` overrides
-    apply to these only (an inference setting such as ``policy.completion_threshold=0.99``).
+    apply to these only (an inference setting such as ``policy.completion_threshold=0.85``).
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates. Every training stage gets ``--profile``'s overrides

@@ -154,9 +154,11 @@ def main(argv=None):
     dataset = DemoDataset(args.demo_dir)
     env_id = dataset.info.get("config", {}).get("env_id") or dataset.metas[0]["env_id"]
     if env_id != "GM-PutBack-v1":
-        raise ValueError(f"--demo-dir must hold GM-PutBack-v1 demonstrations (its put-backs), got {env_id}")
+        raise ValueError(f"demo_dir {args.demo_dir} must hold GM-PutBack-v1 demonstrations (its put-backs), got {env_id}")
     state = load_checkpoint(args.checkpoint) if args.checkpoint else None
     cfg, _ = memory_quality.variant_config(memory_quality._bc_recipe(), [a for o in args.overrides for a in ("--set", o)], state)
+    if not cfg.memory.label:
+        raise ValueError("ghost_probe's label rule reads the memory's ground-truth labels: it needs memory.label=True")
     if cfg.memory.write_rule != "geometric":
         print(f"note: memory.write_rule={cfg.memory.write_rule}: the ghosts are what that rule prunes")
     torch.manual_seed(args.seed)
@@ -182,7 +184,8 @@ def main(argv=None):
     for rule, s in result["summary"].items():
         lines.append(f"| {rule} | {s['put_backs']} | {s['found']} | {s['within']} | {s['within_xy']} "
                      f"| {s['mean_cm']:.1f} | {s['mean_xy_cm']:.1f} |")
-    lines += ["", "Command: `bash scripts/gm python recipes/ghost_probe.py " + " ".join(sys.argv[1:]) + "`", ""]
+    command = " ".join(sys.argv[1:] if argv is None else argv)
+    lines += ["", f"Command: `bash scripts/gm python recipes/ghost_probe.py {command}`", ""]
     (out / f"ghost_probe_{env_id}.md").write_text("\n".join(lines))
     print("\n".join(lines))
     return result
