@@ -86,17 +86,19 @@ def vanished(ghost_mean: torch.Tensor, live_mean: torch.Tensor, radius: float) -
     return torch.cdist(ghost_mean, live_mean).min(-1).values > radius
 
 
-def replay_ghosts(stream, episode):
+def replay_ghosts(stream, episode, at: set):
     """Replay ``episode`` [T] through ``stream`` from an empty memory, keeping every retired
-    Gaussian. Yields (t, ghosts, memory) at each step: ghosts a dict of mean [G,3], color [G,3],
-    t_created [G], body [G] of everything retired before step t's write, memory [] the one read."""
+    Gaussian, up to the last step in ``at``. Yields (t, ghosts, memory) at each step t in ``at``:
+    ghosts a dict of mean [G,3], color [G,3], t_created [G], body [G] of everything retired before
+    step t's write, memory [] the one read."""
     from gm_rl.memory.ops import retired_slots
 
     memory = stream.empty(1)
     keys = dict(mean="mean", color="color", t_created="t_created", body=("label", "body_id"))
     kept = {k: [memory.get(src)[0][:0]] for k, src in keys.items()}  # empty, of the right shapes and dtypes
-    for t in range(episode.shape[0]):
-        yield t, {k: torch.cat(v) for k, v in kept.items()}, memory[0]
+    for t in range(min(episode.shape[0], max(at, default=-1) + 1)):
+        if t in at:  # stacked only where asked: the lists grow every step
+            yield t, {k: torch.cat(v) for k, v in kept.items()}, memory[0]
         _, committed = stream.step(episode[t:t + 1], memory, t)
         gone = retired_slots(memory, committed)[0]
         for key, src in keys.items():
@@ -110,11 +112,7 @@ def put_back_rows(stream, episode, palette: torch.Tensor, episode_index: int, cl
     subtask = episode.get(("task", "subtask")).reshape(-1)
     starts = {t for t in range(len(kind)) if kind[t] == 2 and (t == 0 or subtask[t] != subtask[t - 1])}
     rows = []
-    for t, ghosts, memory in replay_ghosts(stream, episode):
-        if t not in starts:
-            if t > max(starts, default=-1):
-                break
-            continue
+    for t, ghosts, memory in replay_ghosts(stream, episode, starts):
         goal = episode.get(("privileged", "goal_pos"))[t].float()
         colour = int(episode.get(("privileged", "target_color"))[t].reshape(-1)[0])
         pose = episode.get(("privileged", "object_pose"))[t].float()
