@@ -21,6 +21,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from gm_rl.memory.ops import where_batch
+from gm_rl.modules.subtask_tracker import completion_logit_threshold
 
 
 def write_due(step_count: torch.Tensor, event: torch.Tensor, every: int) -> torch.Tensor:
@@ -32,8 +33,6 @@ class MemoryCommit(TensorDictModuleBase):
     def __init__(self, memory_keys: list, every: int = 1, source: str = "predicted", enabled: bool = True,
                  threshold: float = 0.5):
         super().__init__()
-        from gm_rl.modules.subtask_tracker import completion_logit_threshold
-
         self.logit_threshold = completion_logit_threshold(threshold)
         if source not in ("predicted", "env"):
             raise ValueError(f"PolicyConfig.completion_source must be 'predicted' or 'env', got {source!r}")
