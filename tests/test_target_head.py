@@ -415,3 +415,59 @@ def test_a_cue_with_its_own_gate_loads_the_colour_of_a_shared_cue():
     missing, _ = own.load_state_dict(shared.state_dict(), strict=False)
     assert [k for k in missing if not k.startswith("goal_memory_gate.")] == []
     torch.testing.assert_close(own.goal_memory[-1].bias, torch.tensor([0.1, 0.2, 0.3]))
+
+
+def test_sticky_bonus_lands_near_each_pointers_anchor_in_the_same_subtask_only():
+    from gm_rl.modules.target_head import sticky_bonus
+
+    centroid = torch.tensor([[[0.0, 0, 0], [0.03, 0, 0], [0.2, 0, 0]]]).expand(2, 3, 3)
+    mask = torch.tensor([[True, True, True], [True, False, True]])
+    anchor = torch.tensor([[[0.01, 0, 0], [0.2, 0.01, 0]]]).expand(2, 2, 3)  # object near tokens 0, 1; goal near 2
+    out = sticky_bonus(centroid, mask, anchor, torch.tensor([True, True]), bonus=4.0, radius=0.025)
+    assert out.tolist() == [[[4.0, 4.0, 0.0], [0.0, 0.0, 4.0]], [[4.0, 0.0, 0.0], [0.0, 0.0, 4.0]]]  # no masked token
+    other = sticky_bonus(centroid, mask, anchor, torch.tensor([False, True]), bonus=4.0, radius=0.025)
+    assert other[0].abs().sum() == 0 and torch.equal(other[1], out[1])  # tau moved on in sample 0: no anchor
+
+
+def _twin_state(td, anchor, subtask):
+    """``td`` with the sticky pointer's state: anchor [B,2,3] metres, chosen in tau ``subtask``."""
+    td = td.clone()
+    td.set(("policy", "pointer_anchor"), anchor)
+    td.set(("policy", "pointer_anchor_subtask"), torch.full((td.shape[0], 1), subtask))
+    return td
+
+
+def test_sticky_pointer_keeps_its_previous_choice_at_inference_and_leaves_training_alone():
+    torch.manual_seed(0)
+    kw = dict(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hard=True)
+    plain, sticky = TargetPointer(**kw), TargetPointer(**kw, sticky=50.0, sticky_radius=0.03)
+    sticky.load_state_dict(plain.state_dict())
+    td, _ = _twin_scenes(8, torch.Generator().manual_seed(1))
+    free = plain.eval()(td.clone())["policy", "target_attention"].argmax(-1)  # [8,2]
+    twin = 1 - free[:, 0]  # the identical cube the pointer did not choose
+    centroid = td["objects", "centroid"]
+    rows = torch.arange(8)
+    anchor = torch.stack([centroid[rows, twin], centroid[rows, free[:, 1]]], 1)
+    out = sticky.eval()(_twin_state(td, anchor, 0))
+    assert torch.equal(out["policy", "target_attention"].argmax(-1)[:, 0], twin)  # kept on the previous choice
+    # the next step's state: the centroids chosen now, in this tau
+    torch.testing.assert_close(out["next", "policy", "pointer_anchor"], anchor)
+    assert out["next", "policy", "pointer_anchor_subtask"].tolist() == [[0]] * 8
+    # no anchor in this sub-task (-1 at reset, or an earlier tau): the free choice; in training: the plain softmax
+    assert torch.equal(sticky(_twin_state(td, anchor, -1))["policy", "target_attention"].argmax(-1), free)
+    sticky.train(), plain.train()
+    torch.testing.assert_close(sticky(_twin_state(td, anchor, 0))["policy", "target_attention"],
+                               plain(td.clone())["policy", "target_attention"])
+    # a batch without the state (demonstration steps) runs as the plain pointer
+    torch.testing.assert_close(sticky.eval()(td.clone())["policy", "target_attention"], plain.eval()(td.clone())["policy", "target_attention"])
+
+
+def test_sticky_pointer_rejects_a_negative_bonus_or_radius():
+    kw = dict(dim=16, text_dim=8, time_bands=4, t_max=100)
+    for bad, match in (({"sticky": -1.0}, "pointer_sticky"), ({"sticky": 2.0, "sticky_radius": 0.0}, "pointer_sticky_radius")):
+        try:
+            TargetPointer(**kw, **bad)
+        except ValueError as err:
+            assert match in str(err)
+        else:
+            raise AssertionError(f"{bad} was accepted")
