@@ -147,8 +147,8 @@ class PolicyConfig:
     prior_context: str = "backbone"  # the prior reads "backbone" (the backbone's context) | "state" (Z_S, instruction, tau: StateActionPrior)
     pointer_hue: bool = False  # the object pointer's keys also see each token's hue (yellow vs orange under shading)
     pointer_hard: bool = False  # at inference the pointer takes its highest-scoring token instead of the softmax mix
-    pointer_sticky: float = 0.0  # beyond the paper: at inference each pointer's logits gain this for tokens near its previous choice in the same sub-task (TargetPointer; 0: off)
-    pointer_sticky_radius: float = 0.04  # metres: how near a token's centroid must lie to the previous choice to gain pointer_sticky
+    pointer_filter: float = 0.0  # beyond the paper: at inference each pointer's logits gain this times its previous step's log-probabilities, tokens matched by position, within a sub-task (TargetPointer; 0: off)
+    pointer_filter_radius: float = 0.04  # metres: how near a token's centroid must lie to last step's token to inherit its belief
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
     insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)

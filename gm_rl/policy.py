@@ -140,8 +140,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                         goal_token_dropout=p.pointer_goal_token_dropout, goal_colour=p.pointer_goal_colour,
                         goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory,
                         goal_memory_sharpness=p.pointer_goal_memory_sharpness,
-                        goal_memory_colour_label=p.lambda_goal_memory_colour > 0, sticky=p.pointer_sticky,
-                        sticky_radius=p.pointer_sticky_radius)] if pointer else []) + [
+                        goal_memory_colour_label=p.lambda_goal_memory_colour > 0, filter=p.pointer_filter,
+                        filter_radius=p.pointer_filter_radius)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

@@ -54,9 +54,9 @@ COMPLETED = ("policy", "completed")  # whether its completion head fired at the 
 def memory_primer(cfg: Config) -> TensorDictPrimer:
     """A ``TensorDictPrimer`` of the policy's recurrent state, zero at reset: an empty memory of
     ``cfg.memory`` under ``("memory", ...)`` and the sub-task tracker's ``("policy","subtask")``
-    int64 [1] and ``("policy","completed")`` bool [1]; with ``cfg.policy.pointer_sticky`` also the
-    pointer's ``("policy","pointer_anchor")`` float [2,3] and ``("policy","pointer_anchor_subtask")``
-    int64 [1] (-1: no choice yet).
+    int64 [1] and ``("policy","completed")`` bool [1]; with ``cfg.policy.pointer_filter`` also the
+    pointers' ``("policy","pointer_belief"|"pointer_belief_centroid")`` float [2,N_o] / [N_o,3] and
+    ``("policy","pointer_belief_subtask")`` int64 [1] (-1: no belief yet).
 
     With ``cfg.policy.memory_type="token2d"`` the memory is the 2D token bank of
     ``gm_rl.modules.token_memory`` instead (its own ``("memory", ...)`` keys): pass the whole
@@ -75,10 +75,13 @@ def memory_primer(cfg: Config) -> TensorDictPrimer:
         defaults[("memory", *((key,) if isinstance(key, str) else key))] = float(scalar)  # except quat (see tokens)
     tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
     defaults.update({SUBTASK: 0, COMPLETED: 0})
-    if cfg.policy.pointer_sticky:  # the sticky pointer's previous choices (TargetPointer), none at reset
-        tracker["pointer_anchor"] = Unbounded(shape=(2, 3), dtype=torch.float32)
-        tracker["pointer_anchor_subtask"] = Unbounded(shape=(1,), dtype=torch.int64)
-        defaults.update({("policy", "pointer_anchor"): 0.0, ("policy", "pointer_anchor_subtask"): -1})
+    if cfg.policy.pointer_filter:  # the pointers' belief at the previous step (TargetPointer), none at reset
+        n_o = cfg.encoder.max_objects
+        tracker["pointer_belief"] = Unbounded(shape=(2, n_o), dtype=torch.float32)
+        tracker["pointer_belief_centroid"] = Unbounded(shape=(n_o, 3), dtype=torch.float32)
+        tracker["pointer_belief_subtask"] = Unbounded(shape=(1,), dtype=torch.int64)
+        defaults.update({("policy", "pointer_belief"): 0.0, ("policy", "pointer_belief_centroid"): 0.0,
+                         ("policy", "pointer_belief_subtask"): -1})
     return TensorDictPrimer(Composite(memory=leaves, policy=tracker), default_value=defaults, expand_specs=True)
 
 

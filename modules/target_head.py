@@ -19,6 +19,7 @@ backbone. Neither reads a privileged key.
 """
 from __future__ import annotations
 
+import math
 import re
 
 import torch
@@ -36,21 +37,25 @@ MEMORY_CUE_RADIUS = 0.04  # metres: memory_colour_cue's xy footprint (a bin's in
 MEMORY_CUE_SHARPNESS = 5.0  # per squared rgb distance: loose, so a fresh head's near-black colour still ranks colours
 MEMORY_CUE_HEADROOM = 0.02  # metres: memory Gaussians up to this far above a token's centroid count as under it
 MEMORY_CUE_SCALE = 10.0  # goal logits per unit gate per unit cue
-ANCHOR = ("policy", "pointer_anchor")  # [B,2,3] metres, world: the centroids the pointers chose last step (sticky)
-ANCHOR_SUBTASK = ("policy", "pointer_anchor_subtask")  # [B,1] int64: the tau they were chosen in (-1: none)
+BELIEF = ("policy", "pointer_belief")  # [B,2,N_o]: each pointer's log-probabilities over last step's tokens (filter)
+BELIEF_CENTROID = ("policy", "pointer_belief_centroid")  # [B,N_o,3] metres, world: where those tokens were
+BELIEF_SUBTASK = ("policy", "pointer_belief_subtask")  # [B,1] int64: the tau of that step (-1: none yet)
+BELIEF_FLOOR = math.log(1e-3)  # the least log-probability a token inherits: what the filter can add is bounded
 
 
-def sticky_bonus(centroid: torch.Tensor, mask: torch.Tensor, anchor: torch.Tensor, same_subtask: torch.Tensor,
-                 bonus: float, radius: float) -> torch.Tensor:
-    """Logits that keep each pointer on the object it chose before (``TargetPointer(sticky=...)``).
+def carried_belief(centroid: torch.Tensor, prev_centroid: torch.Tensor, prev_log_prob: torch.Tensor,
+                   same_subtask: torch.Tensor, radius: float, floor: float = BELIEF_FLOOR) -> torch.Tensor:
+    """What each token inherits of the pointers' belief at the previous step (``TargetPointer(filter=...)``).
 
-    centroid [B,N_o,3] metres and mask [B,N_o] bool: the object tokens; anchor [B,P,3] metres: each
-    of P pointers' previous choice; same_subtask [B] bool: whether that choice was made in the current
-    sub-task. -> [B,P,N_o]: ``bonus`` where a valid token lies within ``radius`` of the pointer's
-    anchor in a sample still in the same sub-task, else 0."""
-    near = (centroid.unsqueeze(1) - anchor.unsqueeze(2)).norm(dim=-1) < radius  # [B,P,N_o]
-    keep = near & mask.bool().unsqueeze(1) & same_subtask.bool().reshape(-1, 1, 1)
-    return keep.to(centroid.dtype) * bonus
+    centroid [B,N,3] metres: this step's object tokens; prev_centroid [B,M,3] metres and prev_log_prob
+    [B,P,M]: the previous step's tokens and each of P pointers' log-probabilities over them;
+    same_subtask [B] bool: whether that step was in the current sub-task. -> [B,P,N]: the largest
+    previous log-probability of a token within ``radius`` of each token, at least ``floor``; 0 (no
+    history) in a sample whose sub-task changed. Tokens are matched by position because their order
+    and number change from frame to frame."""
+    near = torch.cdist(centroid, prev_centroid) < radius  # [B,N,M]
+    inherited = prev_log_prob.unsqueeze(2).masked_fill(~near.unsqueeze(1), floor).amax(-1).clamp(min=floor)
+    return inherited * same_subtask.to(inherited.dtype).reshape(-1, 1, 1)
 
 
 def fourier(offset: torch.Tensor, bands: int = 4) -> torch.Tensor:
@@ -312,17 +317,21 @@ class TargetPointer(TensorDictModuleBase):
     with the geometric memory (76% with an empty one).
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
-    ``sticky=s`` (``PolicyConfig.pointer_sticky``, inference only): each pointer's logits gain ``s`` for
-    the tokens whose centroid lies within ``sticky_radius`` metres of the centroid it chose at the
-    previous step, as long as tau has not changed since (``sticky_bonus``). Why: traced at 3
-    sub-tasks (docs/RESULTS.md, session 21), the hard object pointer flipped between two cubes of the
-    named colour, 11-27 cm apart, every 2-6 steps of the second ``pick_place``'s approach; each flip
-    turned the descent funnel into a rise, and the gripper never closed before the episode ran out.
-    A sub-task's object is one object throughout, so the previous choice is evidence for the next one
-    (object permanence, as in the track-then-detect association of multi-object trackers, e.g.
-    Bewley et al. 2016's SORT). Its state rides in the env's tensordict as the memory does
-    (``memory_primer`` registers ``("policy","pointer_anchor")`` [B,2,3] metres, world frame, and
-    ``("policy","pointer_anchor_subtask")`` [B,1], -1 at reset); without those keys it is off.
+    ``filter=beta`` (``PolicyConfig.pointer_filter``, inference only): each pointer's logits gain beta
+    times the log-probability it gave, at the previous step of the same sub-task, to the token nearest
+    each token (within ``filter_radius`` metres; ``carried_belief``), so a choice rests on the evidence
+    of several frames rather than one. Why: traced at 3 sub-tasks (docs/RESULTS.md, session 21), the
+    hard object pointer flipped between two cubes of the named colour, 11-27 cm apart, every 2-6
+    steps of the second ``pick_place``'s approach; each flip turned the descent funnel into a rise,
+    and the gripper never closed before the episode ran out. A sub-task's object is one object
+    throughout. This is the forward pass of a hidden Markov model over which token is meant, with
+    the tokens associated by position from frame to frame (as multi-object trackers do, e.g.
+    Bewley et al. 2016's SORT) and the old evidence discounted by beta; ``BELIEF_FLOOR`` bounds what
+    history can add (beta * 6.9 logits), so strong new evidence still wins. A fixed bonus for the
+    previous choice alone (tried first, session 21) also locked in a wrong first choice. Its state
+    rides in the env's tensordict as the memory does (``memory_primer`` registers
+    ``("policy","pointer_belief"|"pointer_belief_centroid"|"pointer_belief_subtask")`` [B,2,N_o] /
+    [B,N_o,3] metres, world / [B,1], the last -1 at reset); without those keys the filter is off.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
@@ -336,13 +345,13 @@ class TargetPointer(TensorDictModuleBase):
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
                  goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
                  goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS,
-                 goal_memory_colour_label: bool = False, sticky: float = 0.0, sticky_radius: float = 0.04):
+                 goal_memory_colour_label: bool = False, filter: float = 0.0, filter_radius: float = 0.04):
         super().__init__()
-        if sticky < 0:
-            raise ValueError(f"TargetPointer: sticky (PolicyConfig.pointer_sticky) must be >= 0 logits, got {sticky}")
-        if sticky and not sticky_radius > 0:
-            raise ValueError(f"TargetPointer: sticky_radius (PolicyConfig.pointer_sticky_radius) must be > 0 metres, got {sticky_radius}")
-        self.sticky, self.sticky_radius = float(sticky), float(sticky_radius)
+        if not 0.0 <= filter < 1.0:
+            raise ValueError(f"TargetPointer: filter (PolicyConfig.pointer_filter) must be in [0, 1), got {filter}")
+        if filter and not filter_radius > 0:
+            raise ValueError(f"TargetPointer: filter_radius (PolicyConfig.pointer_filter_radius) must be > 0 metres, got {filter_radius}")
+        self.filter, self.filter_radius = float(filter), float(filter_radius)
         if goal_memory and not goal_colour:
             raise ValueError("TargetPointer(goal_memory=True) reads the instruction standardised by goal_colour's statistics: "
                              "set goal_colour=True too (PolicyConfig.pointer_goal_colour)")
@@ -364,9 +373,9 @@ class TargetPointer(TensorDictModuleBase):
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         if goal_memory:
             self.in_keys += [("memory", "mean"), ("memory", "color"), ("memory", "existence"), ("memory", "valid")]
-        if self.sticky:
-            self.in_keys += [ANCHOR, ANCHOR_SUBTASK]
-            self.out_keys = list(self.out_keys) + [("next", *ANCHOR), ("next", *ANCHOR_SUBTASK)]
+        if self.filter:
+            self.in_keys += [BELIEF, BELIEF_CENTROID, BELIEF_SUBTASK]
+            self.out_keys = list(self.out_keys) + [("next", *BELIEF), ("next", *BELIEF_CENTROID), ("next", *BELIEF_SUBTASK)]
             self.out_keys = list(self.out_keys) + [("policy", "goal_memory_colour")]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
         # objects by colour, and with position in its keys it memorised the training layouts instead
@@ -441,18 +450,22 @@ class TargetPointer(TensorDictModuleBase):
         elif self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone
             keep = torch.rand(b, 1, device=tokens.device) >= self.goal_token_dropout
             token_logits = token_logits * keep.to(token_logits.dtype)
-        bonus = self._sticky_bonus(tensordict, centroid, mask, tau)  # [B,2,N_o] (zeros when off)
-        goal_attention = (token_logits + looks_logits + bonus[:, 1]).masked_fill(~mask, -1e9).softmax(-1)
+        filtering = self.filter and not self.training and tensordict.get(BELIEF, None) is not None
+        bonus = self._carried(tensordict, centroid, tau) if filtering else centroid.new_zeros(b, 2, n)  # [B,2,N_o]
+        goal_logits = (token_logits + looks_logits + bonus[:, 1]).masked_fill(~mask, -1e9)
         if self.relation is not None:
-            looks = looks + self.relation(fourier(self._goal_distance(goal_attention, centroid)))
-        object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]
-        attention = torch.stack([object_logits.masked_fill(~mask, -1e9).softmax(-1), goal_attention], 1)  # [B,2,N_o]
+            looks = looks + self.relation(fourier(self._goal_distance(goal_logits.softmax(-1), centroid)))
+        object_logits = ((queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]).masked_fill(~mask, -1e9)
+        logits = torch.stack([object_logits, goal_logits], 1)  # [B,2,N_o]
+        attention = logits.softmax(-1)  # [B,2,N_o]
         if self.hard and not self.training:
             # a softmax mix puts a share of the offset on other tokens: 5% on a token 40 cm away is 2 cm
             attention = torch.nn.functional.one_hot(attention.argmax(-1), n).to(attention.dtype)
-        if self.sticky and not self.training and tensordict.get(ANCHOR, None) is not None:
-            tensordict.set(("next", *ANCHOR), (attention @ centroid).to(tensordict.get(ANCHOR).dtype))
-            tensordict.set(("next", *ANCHOR_SUBTASK), tau.reshape(b, 1).to(torch.int64))
+        if filtering:  # this step's belief, for the next
+            belief = logits.log_softmax(-1).clamp(min=BELIEF_FLOOR)
+            tensordict.set(("next", *BELIEF), belief.to(tensordict.get(BELIEF).dtype))
+            tensordict.set(("next", *BELIEF_CENTROID), centroid.to(tensordict.get(BELIEF_CENTROID).dtype))
+            tensordict.set(("next", *BELIEF_SUBTASK), tau.reshape(b, 1).to(torch.int64))
         rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
         offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
         features = fourier(offset)
@@ -484,15 +497,11 @@ class TargetPointer(TensorDictModuleBase):
                     state_dict[prefix + name] = state_dict[prefix + name][:3]
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def _sticky_bonus(self, tensordict: TensorDictBase, centroid: torch.Tensor, mask: torch.Tensor,
-                      tau: torch.Tensor) -> torch.Tensor:
-        """[B,2,N_o] logits for ``sticky``: ``sticky_bonus`` of the state's anchors; zeros in training,
-        when off, or where the tensordict carries no anchor (a batch of demonstration steps)."""
-        anchor = tensordict.get(ANCHOR, None) if self.sticky and not self.training else None
-        if anchor is None:
-            return centroid.new_zeros(centroid.shape[0], 2, centroid.shape[1])
-        return sticky_bonus(centroid, mask, anchor.to(centroid.dtype), tensordict.get(ANCHOR_SUBTASK).reshape(-1) == tau,
-                            self.sticky, self.sticky_radius)
+    def _carried(self, tensordict: TensorDictBase, centroid: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """[B,2,N_o] logits the filter adds: beta times ``carried_belief`` of the state's belief."""
+        same = tensordict.get(BELIEF_SUBTASK).reshape(-1) == tau
+        prev = tensordict.get(BELIEF_CENTROID).to(centroid.dtype)
+        return self.filter * carried_belief(centroid, prev, tensordict.get(BELIEF).to(centroid.dtype), same, self.filter_radius)
 
     @staticmethod
     def _goal_distance(goal_attention: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:

@@ -81,15 +81,16 @@ def test_collector_carries_memory_and_can_drop_it(cfg):
     assert (batch["uma", "inserted"][batch["step_count"].squeeze(-1) == 0] > 0).all()  # memory emptied at reset
 
 
-def test_sticky_pointer_state_rides_in_the_env_through_a_collector():
-    """``policy.pointer_sticky``: the primer carries the pointers' previous choices, -1 (none) at
-    reset; each step's anchor is the centroids the hard pointers chose at the step before, in the
-    tau they were chosen in (the real simulator, a tiny untrained policy)."""
+
+def test_pointer_filter_state_rides_in_the_env_through_a_collector():
+    """``policy.pointer_filter``: the primer carries the pointers' belief, none (-1) at reset; each
+    step reads the tokens and log-probabilities of the step before, in the tau it was taken in (the
+    real simulator, a tiny untrained policy)."""
     from gm_rl.evaluation import eval_env_factory
     from gm_rl.policy import make_policy
 
     cfg = get_config("tiny").replace(**{"memory.capacity": 256, "encoder.live_gaussians": 128, "policy.pointer_hard": True,
-                                        "policy.pointer_sticky": 5.0})
+                                        "policy.pointer_filter": 0.8})
     torch.manual_seed(0)
     policy = make_policy(cfg).eval()
     factory = eval_env_factory("GM-HiddenBin-v1", cfg, num_subtasks=2, cameras="two_view", image_size=32, seed=7,
@@ -97,12 +98,14 @@ def test_sticky_pointer_state_rides_in_the_env_through_a_collector():
     collector = Collector(factory, policy, frames_per_batch=8, total_frames=8)
     batch = next(iter(collector)).reshape(-1)
     collector.shutdown()
-    anchor, tau = batch["policy", "pointer_anchor"], batch["policy", "pointer_anchor_subtask"].squeeze(-1)
+    tau = batch["policy", "pointer_belief_subtask"].squeeze(-1)
     first = batch["step_count"].squeeze(-1) == 0
     assert first[0] and first.sum() == 2  # two 6-step episodes began in the 8 frames
     assert (tau[first] == -1).all() and (tau[~first] >= 0).all()
     same = ~first[1:]  # consecutive frames of one episode
-    torch.testing.assert_close(anchor[1:][same], batch["next", "policy", "pointer_anchor"][:-1][same])
-    assert torch.equal(batch["next", "policy", "pointer_anchor_subtask"].squeeze(-1), batch["policy", "subtask"].squeeze(-1))
-    attention, centroid = batch["policy", "target_attention"], batch["objects", "centroid"]
-    torch.testing.assert_close(batch["next", "policy", "pointer_anchor"], attention @ centroid)
+    for key in ("pointer_belief", "pointer_belief_centroid"):
+        torch.testing.assert_close(batch["policy", key][1:][same], batch["next", "policy", key][:-1][same])
+    assert torch.equal(batch["next", "policy", "pointer_belief_subtask"].squeeze(-1), batch["policy", "subtask"].squeeze(-1))
+    torch.testing.assert_close(batch["next", "policy", "pointer_belief_centroid"], batch["objects", "centroid"])
+    chosen = batch["next", "policy", "pointer_belief"].argmax(-1)
+    assert torch.equal(chosen, batch["policy", "target_attention"].argmax(-1))  # the hard choice is the belief's best

@@ -417,54 +417,62 @@ def test_a_cue_with_its_own_gate_loads_the_colour_of_a_shared_cue():
     torch.testing.assert_close(own.goal_memory[-1].bias, torch.tensor([0.1, 0.2, 0.3]))
 
 
-def test_sticky_bonus_lands_near_each_pointers_anchor_in_the_same_subtask_only():
-    from gm_rl.modules.target_head import sticky_bonus
 
-    centroid = torch.tensor([[[0.0, 0, 0], [0.03, 0, 0], [0.2, 0, 0]]]).expand(2, 3, 3)
-    mask = torch.tensor([[True, True, True], [True, False, True]])
-    anchor = torch.tensor([[[0.01, 0, 0], [0.2, 0.01, 0]]]).expand(2, 2, 3)  # object near tokens 0, 1; goal near 2
-    out = sticky_bonus(centroid, mask, anchor, torch.tensor([True, True]), bonus=4.0, radius=0.025)
-    assert out.tolist() == [[[4.0, 4.0, 0.0], [0.0, 0.0, 4.0]], [[4.0, 0.0, 0.0], [0.0, 0.0, 4.0]]]  # no masked token
-    other = sticky_bonus(centroid, mask, anchor, torch.tensor([False, True]), bonus=4.0, radius=0.025)
-    assert other[0].abs().sum() == 0 and torch.equal(other[1], out[1])  # tau moved on in sample 0: no anchor
+def test_carried_belief_is_the_best_previous_log_probability_nearby_floored_and_none_across_subtasks():
+    from gm_rl.modules.target_head import carried_belief
+
+    centroid = torch.tensor([[[0.0, 0, 0], [0.2, 0, 0], [0.5, 0, 0]]]).expand(2, 3, 3)
+    prev = torch.tensor([[[0.01, 0, 0], [0.0, 0.015, 0], [0.21, 0, 0]]]).expand(2, 3, 3)  # token 2 is new
+    log_prob = torch.tensor([[[-3.0, -1.0, -0.5], [-0.1, -20.0, -2.0]]]).expand(2, 2, 3)  # [B,P=2,M=3]
+    out = carried_belief(centroid, prev, log_prob, torch.tensor([True, False]), radius=0.025, floor=-5.0)
+    torch.testing.assert_close(out[0], torch.tensor([[-1.0, -0.5, -5.0], [-0.1, -2.0, -5.0]]))  # best match; new: the floor
+    assert out[1].abs().sum() == 0  # the sub-task changed: no history
 
 
-def _twin_state(td, anchor, subtask):
-    """``td`` with the sticky pointer's state: anchor [B,2,3] metres, chosen in tau ``subtask``."""
+def _belief_state(td, prev_log_prob, subtask):
+    """``td`` with the filter's state: last step's tokens where this step's are, the pointers'
+    log-probabilities [B,2,N_o] over them, chosen in tau ``subtask``."""
     td = td.clone()
-    td.set(("policy", "pointer_anchor"), anchor)
-    td.set(("policy", "pointer_anchor_subtask"), torch.full((td.shape[0], 1), subtask))
+    td.set(("policy", "pointer_belief"), prev_log_prob)
+    td.set(("policy", "pointer_belief_centroid"), td["objects", "centroid"].clone())
+    td.set(("policy", "pointer_belief_subtask"), torch.full((td.shape[0], 1), subtask))
     return td
 
 
-def test_sticky_pointer_keeps_its_previous_choice_at_inference_and_leaves_training_alone():
+def test_filtered_pointer_weighs_its_previous_belief_at_inference_and_leaves_training_alone():
     torch.manual_seed(0)
     kw = dict(dim=16, text_dim=8, time_bands=4, t_max=100, subtask_key=("task", "subtask"), hard=True)
-    plain, sticky = TargetPointer(**kw), TargetPointer(**kw, sticky=50.0, sticky_radius=0.03)
-    sticky.load_state_dict(plain.state_dict())
+    plain, filtered = TargetPointer(**kw), TargetPointer(**kw, filter=0.9, filter_radius=0.03)
+    filtered.load_state_dict(plain.state_dict())
     td, _ = _twin_scenes(8, torch.Generator().manual_seed(1))
-    free = plain.eval()(td.clone())["policy", "target_attention"].argmax(-1)  # [8,2]
-    twin = 1 - free[:, 0]  # the identical cube the pointer did not choose
-    centroid = td["objects", "centroid"]
-    rows = torch.arange(8)
-    anchor = torch.stack([centroid[rows, twin], centroid[rows, free[:, 1]]], 1)
-    out = sticky.eval()(_twin_state(td, anchor, 0))
-    assert torch.equal(out["policy", "target_attention"].argmax(-1)[:, 0], twin)  # kept on the previous choice
-    # the next step's state: the centroids chosen now, in this tau
-    torch.testing.assert_close(out["next", "policy", "pointer_anchor"], anchor)
-    assert out["next", "policy", "pointer_anchor_subtask"].tolist() == [[0]] * 8
-    # no anchor in this sub-task (-1 at reset, or an earlier tau): the free choice; in training: the plain softmax
-    assert torch.equal(sticky(_twin_state(td, anchor, -1))["policy", "target_attention"].argmax(-1), free)
-    sticky.train(), plain.train()
-    torch.testing.assert_close(sticky(_twin_state(td, anchor, 0))["policy", "target_attention"],
-                               plain(td.clone())["policy", "target_attention"])
-    # a batch without the state (demonstration steps) runs as the plain pointer
-    torch.testing.assert_close(sticky.eval()(td.clone())["policy", "target_attention"], plain.eval()(td.clone())["policy", "target_attention"])
+    free = plain.eval()(td.clone())
+    choice = free["policy", "target_attention"].argmax(-1)  # [8,2]
+    twin = 1 - choice[:, 0]  # the identical cube the pointer did not choose
+    # a belief sure of the twin (and of the goal it chose): the twin is kept
+    sure = torch.full((8, 2, 3), -10.0)
+    sure[torch.arange(8), 0, twin] = 0.0
+    sure[torch.arange(8), 1, choice[:, 1]] = 0.0
+    out = filtered.eval()(_belief_state(td, sure, 0))
+    assert torch.equal(out["policy", "target_attention"].argmax(-1)[:, 0], twin)
+    # the next step's state: this step's tokens and the posterior, in this tau
+    torch.testing.assert_close(out["next", "policy", "pointer_belief_centroid"], td["objects", "centroid"])
+    assert out["next", "policy", "pointer_belief_subtask"].tolist() == [[0]] * 8
+    post = out["next", "policy", "pointer_belief"]
+    assert post.shape == (8, 2, 3) and torch.equal(post.argmax(-1)[:, 0], twin) and (post <= 0).all()
+    # an even belief adds nothing; a belief from another sub-task (or -1, none) is ignored
+    even = torch.full((8, 2, 3), -1.0)
+    torch.testing.assert_close(filtered(_belief_state(td, even, 0))["policy", "target_offset"], free["policy", "target_offset"])
+    assert torch.equal(filtered(_belief_state(td, sure, -1))["policy", "target_attention"].argmax(-1), choice)
+    # in training, and on a batch without the state (demonstration steps): the plain pointer
+    sticky_train = filtered.train()(_belief_state(td, sure, 0))["policy", "target_attention"]
+    torch.testing.assert_close(sticky_train, plain.train()(td.clone())["policy", "target_attention"])
+    torch.testing.assert_close(filtered.eval()(td.clone())["policy", "target_attention"], free["policy", "target_attention"])
 
 
-def test_sticky_pointer_rejects_a_negative_bonus_or_radius():
+def test_filtered_pointer_rejects_a_weight_outside_0_1_or_a_radius_of_0():
     kw = dict(dim=16, text_dim=8, time_bands=4, t_max=100)
-    for bad, match in (({"sticky": -1.0}, "pointer_sticky"), ({"sticky": 2.0, "sticky_radius": 0.0}, "pointer_sticky_radius")):
+    for bad, match in (({"filter": -0.1}, "pointer_filter"), ({"filter": 1.0}, "pointer_filter"),
+                       ({"filter": 0.5, "filter_radius": 0.0}, "pointer_filter_radius")):
         try:
             TargetPointer(**kw, **bad)
         except ValueError as err:
