@@ -31,14 +31,37 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
+def pointed_bodies(attention: torch.Tensor, group: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
+    """Which body each pointer chose: attention [B,P,N_o] over object tokens, group [B,M] (each live
+    Gaussian's token, -1 none) and body [B,M] (its ground-truth body id: 0 background, -1 robot, k
+    object k-1) -> [B,P] int64, the most common body id among the Gaussians of the chosen token
+    (-2 where that token holds none)."""
+    chosen = attention.argmax(-1)  # [B,P]
+    out = torch.full(chosen.shape, -2, dtype=torch.int64)
+    for b in range(chosen.shape[0]):
+        for p in range(chosen.shape[1]):
+            ids = body[b][group[b] == chosen[b, p]]
+            if ids.numel():
+                out[b, p] = torch.mode(ids.long()).values
+    return out
+
+
+def body_label(body_id: int, names: list) -> str:
+    """A body id of ``pointed_bodies`` as a name: an object's, "robot", "background" or "none"."""
+    return {-2: "none", -1: "robot", 0: "background"}.get(body_id) or names[body_id - 1]
+
+
 def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
     """Run one episode of ``policy`` in ``env``; per step: dict of the policy's and expert's actions,
-    the true and predicted offsets (0.1 m units), sub-task, tau, grasp flag."""
+    the true and predicted offsets (0.1 m units), sub-task, tau, grasp flag, and with a
+    ``GaussianLabeler`` in the policy the bodies its pointers chose and the one the label names."""
     from torchrl.envs.utils import step_mdp
 
     from gm_rl.modules.gaussian_memory import SUBTASK
-    from gm_rl.modules.target_head import target_offsets
+    from gm_rl.memory_analysis import body_names
+    from gm_rl.modules.target_head import target_body, target_offsets
 
+    names = body_names(env)
     rows = []
     td = env.reset()
     for t in range(max_steps):
@@ -56,6 +79,11 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
             offset_true=truth.reshape(-1).tolist(),
             offset_pred=None if pred is None else pred.reshape(-1).tolist(),
         )
+        if pred is not None and ("live", "label", "body_id") in td.keys(True):
+            chosen = pointed_bodies(td.get(("policy", "target_attention")), td.get(("live", "group")),
+                                    td.get(("live", "label", "body_id")))[0].tolist()
+            named = int(target_body(td.get(("privileged", "object_pose")), td.get(("privileged", "target_pose"))).reshape(-1)[0])
+            row.update(pointed=[body_label(i, names) for i in chosen], named=body_label(named, names))
         rows.append(row)
         if every and t % every == 0:
             print(format_row(row))
@@ -76,6 +104,8 @@ def format_row(r: dict) -> str:
     if r["offset_pred"] is not None:
         err = torch.tensor(r["offset_pred"]) - torch.tensor(r["offset_true"])
         line += f"  ptr err obj {err[:3].norm() * 10:4.1f} cm goal {err[3:].norm() * 10:4.1f} cm"
+    if "pointed" in r:
+        line += f"  chose {r['pointed'][0]} (named {r['named']}) / {r['pointed'][1]}"
     return line
 
 
@@ -110,7 +140,10 @@ def main(argv=None):
     from gm_rl.evaluation import eval_env_factory
     from gm_rl.policy import load_policy
 
+    from gm_rl.memory_analysis import with_labeler
+
     policy, cfg, _ = load_policy(args.checkpoint, args.overrides)
+    policy = with_labeler(policy)  # (privileged labels for the trace only: the pointers never read them)
     env = eval_env_factory(args.env_id, cfg, num_subtasks=args.num_subtasks, cameras="three_view", image_size=64,
                            seed=args.seed, steps_per_subtask=args.steps_per_subtask)()
     torch.manual_seed(args.seed)
