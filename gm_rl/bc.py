@@ -262,7 +262,9 @@ class SequenceBC:
                 looks_goal = torch.where(apart, goal, torch.full_like(goal, -1))
             num, den = pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
                                     td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
-                                    goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout)
+                                    goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout,
+                                    object_looks=td.get(("policy", "object_attention_looks"), None),
+                                    object_looks_weight=p.lambda_object_colour)
             if p.lambda_goal_memory_colour > 0 and "named_colour" in td.keys():
                 # the memory cue's colour on the named cube's palette colour (target_head.named_colour)
                 err = (td.get(("policy", "goal_memory_colour")) - td.get("named_colour").to(num.dtype)).pow(2).sum(-1)

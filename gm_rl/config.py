@@ -147,6 +147,8 @@ class PolicyConfig:
     prior_context: str = "backbone"  # the prior reads "backbone" (the backbone's context) | "state" (Z_S, instruction, tau: StateActionPrior)
     pointer_hue: bool = False  # the object pointer's keys also see each token's hue (yellow vs orange under shading)
     pointer_hard: bool = False  # at inference the pointer takes its highest-scoring token instead of the softmax mix
+    pointer_object_colour: bool = False  # beyond the paper: the object logits also match each token's colour to one predicted from the standardised instruction (TargetPointer; needs pointer_goal_colour)
+    lambda_object_colour: float = 1.0  # weight of that colour match's own cross-entropy on the object's token (pointer_object_colour)
     pointer_filter: float = 0.0  # beyond the paper: at inference each pointer's logits gain this times its previous step's log-probabilities, tokens matched by position, within a sub-task (TargetPointer; 0: off)
     pointer_filter_radius: float = 0.04  # metres: how near a token's centroid must lie to last step's token to inherit its belief
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")

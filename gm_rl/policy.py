@@ -141,7 +141,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                         goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory,
                         goal_memory_sharpness=p.pointer_goal_memory_sharpness,
                         goal_memory_colour_label=p.lambda_goal_memory_colour > 0, filter=p.pointer_filter,
-                        filter_radius=p.pointer_filter_radius)] if pointer else []) + [
+                        filter_radius=p.pointer_filter_radius, object_colour=p.pointer_object_colour)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

@@ -221,15 +221,19 @@ class TargetHead(TensorDictModuleBase):
 def pointer_loss(pred: torch.Tensor, label: torch.Tensor, attention: torch.Tensor, slot: torch.Tensor | None,
                  mask: torch.Tensor, parts: bool = False, goal: torch.Tensor | None = None,
                  goal_looks: torch.Tensor | None = None, looks_goal: torch.Tensor | None = None,
-                 looks_weight: float = 1.0):
+                 looks_weight: float = 1.0, object_looks: torch.Tensor | None = None, object_looks_weight: float = 1.0):
     """``TargetHead.loss`` plus the cross-entropy of the object pointer's choice: attention [B,2,N_o],
     slot [B] (the target's token, -1: no label this step) -> (sum, count) with ``parts``. ``goal`` [B]
     (``goal_slot``): the goal pointer's token, its cross-entropy added the same way. ``goal_looks``
     [B,N_o] (``("policy","goal_attention_looks")``): the looks-only goal attention, whose cross-entropy
     against ``looks_goal`` [B] (default ``goal``; -1: none, e.g. where ``looks_apart`` is False) is
-    added times ``looks_weight``."""
+    added times ``looks_weight``. ``object_looks`` [B,N_o] (``("policy","object_attention_looks")``): the
+    object pointer's colour-only attention, whose cross-entropy against ``slot`` is added times
+    ``object_looks_weight``."""
     num, den = TargetHead.loss(pred, label, mask, parts=True)
     choices = [(attention[:, 0], slot, 1.0), (attention[:, 1], goal, 1.0)]
+    if object_looks is not None:
+        choices.append((object_looks, slot, object_looks_weight))
     if goal_looks is not None:
         if goal is None:
             raise ValueError("pointer_loss(goal_looks=...) needs the goal labels (goal=, 'goal_slot')")
@@ -317,6 +321,18 @@ class TargetPointer(TensorDictModuleBase):
     with the geometric memory (76% with an empty one).
     Reads ``("memory","mean"|"color"|"existence"|"valid")`` [B,N,3|3|-|-] too.
 
+    ``object_colour=True`` (``PolicyConfig.pointer_object_colour``, with ``goal_colour``): the object
+    logits also fall with each token's squared rgb distance to a colour predicted from the
+    standardised instruction and tau, times a gate predicted with it (both zero-initialised), as
+    ``goal_colour`` does for the goal. In training that colour match alone is also scored against the
+    object's token (``("policy","object_attention_looks")`` [B,N_o], a cross-entropy weighted
+    ``PolicyConfig.lambda_object_colour``), so it learns to choose by colour even where the full
+    keys are already right. Why: traced at 3 sub-tasks (docs/RESULTS.md, session 21), in 4 of 6
+    failed validation episodes the object pointer chose a cube of another colour for all of
+    ``pick_place`` (often the marker's: "put the green cube on the yellow marker" -> the yellow
+    cube). Its keys read the raw instruction embedding, in which two colour words in one sentence
+    are hard to tell apart; the standardised embedding made the goal's colour learnable (session 13).
+
     ``filter=beta`` (``PolicyConfig.pointer_filter``, inference only): each pointer's logits gain beta
     times the log-probability it gave, at the previous step of the same sub-task, to the token nearest
     each token (within ``filter_radius`` metres; ``carried_belief``), so a choice rests on the evidence
@@ -345,8 +361,12 @@ class TargetPointer(TensorDictModuleBase):
                  relation: bool = False, goal_looks: bool = False, hard: bool = False, hue: bool = False,
                  goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
                  goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS,
-                 goal_memory_colour_label: bool = False, filter: float = 0.0, filter_radius: float = 0.04):
+                 goal_memory_colour_label: bool = False, filter: float = 0.0, filter_radius: float = 0.04,
+                 object_colour: bool = False):
         super().__init__()
+        if object_colour and not goal_colour:
+            raise ValueError("TargetPointer(object_colour=True) reads the instruction standardised by goal_colour's statistics: "
+                             "set goal_colour=True too (PolicyConfig.pointer_goal_colour)")
         if not 0.0 <= filter < 1.0:
             raise ValueError(f"TargetPointer: filter (PolicyConfig.pointer_filter) must be in [0, 1), got {filter}")
         if filter and not filter_radius > 0:
@@ -373,6 +393,10 @@ class TargetPointer(TensorDictModuleBase):
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         if goal_memory:
             self.in_keys += [("memory", "mean"), ("memory", "color"), ("memory", "existence"), ("memory", "valid")]
+        # object_colour: the colour the sub-task's object should have (rgb) and how much it counts, from the text
+        self.object_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if object_colour else None
+        if object_colour:  # (written in training only)
+            self.out_keys = list(self.out_keys) + [("policy", "object_attention_looks")]
         if self.filter:
             self.in_keys += [BELIEF, BELIEF_CENTROID, BELIEF_SUBTASK]
             self.out_keys = list(self.out_keys) + [("next", *BELIEF), ("next", *BELIEF_CENTROID), ("next", *BELIEF_SUBTASK)]
@@ -455,7 +479,14 @@ class TargetPointer(TensorDictModuleBase):
         goal_logits = (token_logits + looks_logits + bonus[:, 1]).masked_fill(~mask, -1e9)
         if self.relation is not None:
             looks = looks + self.relation(fourier(self._goal_distance(goal_logits.softmax(-1), centroid)))
-        object_logits = ((queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]).masked_fill(~mask, -1e9)
+        object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]
+        if self.object_colour is not None:  # (the constructor made sure goal_colour, and so `standard`, exists)
+            want = self.object_colour(standard)  # [B,4]: rgb, gate (start at zero)
+            colour_logits = -want[:, 3:] * (colour - want[:, None, :3]).pow(2).sum(-1) * GOAL_COLOUR_SCALE  # [B,N_o]
+            object_logits = object_logits + colour_logits
+            if self.training:  # the colour match alone, for its own cross-entropy
+                tensordict.set(("policy", "object_attention_looks"), colour_logits.masked_fill(~mask, -1e9).softmax(-1))
+        object_logits = object_logits.masked_fill(~mask, -1e9)
         logits = torch.stack([object_logits, goal_logits], 1)  # [B,2,N_o]
         attention = logits.softmax(-1)  # [B,2,N_o]
         if self.hard and not self.training:

@@ -479,3 +479,38 @@ def test_filtered_pointer_rejects_a_weight_outside_0_1_or_a_radius_of_0():
             assert match in str(err)
         else:
             raise AssertionError(f"{bad} was accepted")
+
+
+def test_object_colour_learns_the_named_colour_from_its_own_cross_entropy_and_starts_without_effect():
+    """The colour-only object attention (written in training) is fitted on the object's token; the
+    acting object choice then follows the named colour on new layouts."""
+    from gm_rl.modules.target_head import pointer_loss
+
+    plain, pointer = _plain_and_switched(goal_colour=True, object_colour=True)
+    test, named = _colour_scenes(300, torch.Generator().manual_seed(1))
+    torch.testing.assert_close(pointer(test.clone())["policy", "target_attention"], plain(test.clone())["policy", "target_attention"])
+    opt = torch.optim.Adam(pointer.object_colour.parameters(), lr=1e-2)  # only the colour match learns
+    gen, every = torch.Generator().manual_seed(0), torch.ones(64, dtype=torch.bool)
+    for _ in range(150):
+        td, slot = _colour_scenes(64, gen)
+        out = pointer.train()(td)
+        args = (out["policy", "target_offset"], td["policy", "target_offset"].detach(), out["policy", "target_attention"], slot, every)
+        looks = out["policy", "object_attention_looks"]
+        loss = pointer_loss(*args, object_looks=looks, object_looks_weight=2.0)
+        ce = -(looks.gather(1, slot[:, None]) + 1e-6).log().mean()
+        torch.testing.assert_close(loss, pointer_loss(*args) + 2.0 * ce)  # the colour match's own term, weighted
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    out = pointer.eval()(test.clone())
+    assert ("policy", "object_attention_looks") not in out.keys(True)  # (training only)
+    assert (out["policy", "target_attention"][:, 0].argmax(-1) == named).float().mean() > 0.9
+
+
+def test_object_colour_needs_the_goal_colour_statistics():
+    try:
+        TargetPointer(dim=16, text_dim=8, time_bands=4, t_max=100, object_colour=True)
+    except ValueError as err:
+        assert "goal_colour" in str(err)
+    else:
+        raise AssertionError("object_colour without goal_colour was accepted")
