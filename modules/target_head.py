@@ -327,10 +327,10 @@ class TargetPointer(TensorDictModuleBase):
     ``goal_colour`` does for the goal. In training that colour match alone is also scored against the
     object's token (``("policy","object_attention_looks")`` [B,N_o], a cross-entropy weighted
     ``PolicyConfig.lambda_object_colour``), so it learns to choose by colour even where the full
-    keys are already right. Why: traced at 3 sub-tasks (docs/RESULTS.md, session 21), in 4 of 6
-    failed validation episodes the object pointer chose a cube of another colour for all of
-    ``pick_place`` (often the marker's: "put the green cube on the yellow marker" -> the yellow
-    cube). Its keys read the raw instruction embedding, in which two colour words in one sentence
+    keys are already right. Why: traced at 3 sub-tasks (docs/RESULTS.md, session 21), in all 5
+    failed validation episodes the object pointer chose a cube of another colour for most of
+    ``pick_place`` (once the marker's: "put the green cube on the yellow marker" -> the yellow
+    cube); fitted alone on that checkpoint, 83% at 3 sub-tasks against 72% (100 episodes). Its keys read the raw instruction embedding, in which two colour words in one sentence
     are hard to tell apart; the standardised embedding made the goal's colour learnable (session 13).
 
     ``filter=beta`` (``PolicyConfig.pointer_filter``, inference only): each pointer's logits gain beta
@@ -344,7 +344,10 @@ class TargetPointer(TensorDictModuleBase):
     the tokens associated by position from frame to frame (as multi-object trackers do, e.g.
     Bewley et al. 2016's SORT) and the old evidence discounted by beta; ``BELIEF_FLOOR`` bounds what
     history can add (beta * 6.9 logits), so strong new evidence still wins. A fixed bonus for the
-    previous choice alone (tried first, session 21) also locked in a wrong first choice. Its state
+    previous choice alone (tried first, session 21) also locked in a wrong first choice. Measured
+    (session 21): beta 0.8 solved 11 of 12 validation episodes against 9, but on 100 evaluation
+    episodes it scored 74% against 72%, no gain: most failures there were a wrong colour, which
+    ``object_colour`` addresses. Its state
     rides in the env's tensordict as the memory does (``memory_primer`` registers
     ``("policy","pointer_belief"|"pointer_belief_centroid"|"pointer_belief_subtask")`` [B,2,N_o] /
     [B,N_o,3] metres, world / [B,1], the last -1 at reset); without those keys the filter is off.

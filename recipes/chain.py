@@ -13,7 +13,10 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
 (4) the memory cue's gate, fitted alone in ``--cue-iterations`` sequence passes with the memory
     threaded through whole episodes (run ``<run-name>_cue``; session 17: the gate is trained only
     by the goal's loss in sequence mode);
-(5) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
+(5) the object pointer's colour match, fitted alone in ``--colour-iterations`` single steps (run
+    ``<run-name>_colour``, ``policy.pointer_object_colour``; session 21: the object pointer chose a
+    cube of another colour, once the marker's, in all 5 failed validation episodes traced);
+(6) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
     and with the memory off at the largest count (issue 5's contrast); ``--eval-set`` overrides
     apply to these only (an inference setting such as ``policy.completion_threshold=0.85``).
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
@@ -23,8 +26,8 @@ of the stages and the success rates. Every training stage gets ``--profile``'s o
 
 A rerun with a larger budget continues the chain: ``--dagger-rounds 4`` after 3 trains round 3
 only. A finished memory-cue run that started from another checkpoint or other rounds is moved
-aside to ``<run>.superseded-<i>`` (nothing is deleted) and fitted again, its minutes leave the
-total, and an evaluation counts as done only for the checkpoint's current bytes (its sha256).
+aside to ``<run>.superseded-<i>`` (nothing is deleted) and fitted again, as is the colour run after
+it (matched to the cue checkpoint's sha256, since the path stays), their minutes leave the total, and an evaluation counts as done only for the checkpoint's current bytes (its sha256).
 """
 from __future__ import annotations
 
@@ -57,6 +60,7 @@ class Args:
     dagger_lr: float = 3e-4
     dagger_workers: int = 2  # rollouts in parallel worker processes
     cue_iterations: int = 20  # sequence passes fitting the memory cue's gate alone (0: skip)
+    colour_iterations: int = 400  # single steps fitting the object pointer's colour match alone (0: skip)
     eval_episodes: int = 100  # per sub-task count (0: no evaluation)
     eval_subtasks: str = "3,2"  # in this order; 3 is the task's default
     eval_memory_off: bool = True  # also evaluate the largest count with the memory off (right after it)
@@ -101,13 +105,19 @@ def superseded(run: Path, wanted: dict) -> bool:
     changed = {k: (had.get(k), v) for k, v in wanted.items() if had.get(k) != v}
     if not changed:
         return False
+    move_aside(run, f"started from other inputs {changed} (recorded, wanted)")
+    return True
+
+
+def move_aside(run: Path, why: str) -> Path:
+    """Rename training run ``run`` to the first free ``<run>.superseded-<i>`` (nothing is deleted)."""
     i = 0
     while run.with_name(f"{run.name}.superseded-{i}").exists():
         i += 1
     aside = run.with_name(f"{run.name}.superseded-{i}")
     os.replace(run, aside)
-    print(f"{run} started from other inputs {changed} (recorded, wanted): moved to {aside}")
-    return True
+    print(f"{run} {why}: moved to {aside}")
+    return aside
 
 
 def chain_table(args: Args, record: dict, sha: str = "") -> str:
@@ -210,7 +220,23 @@ def main(argv=None):
                 "--train-only", "goal_memory_gate", "--lr-mult", "goal_memory_gate=5"]))
         policy = str(run / cue / "checkpoint.pt")
 
-    # ---- 5. evaluation ---------------------------------------------------------------------
+    # ---- 5. the object pointer's colour match, on single steps --------------------------------
+    if args.colour_iterations > 0:
+        colour, start = f"{args.run_name}_colour", sha256_file(policy)
+        # a refitted cue keeps its path: the run is matched to the bytes it started from
+        if record.get("colour_from") not in (None, start) and (run / colour).exists():
+            move_aside(run / colour, "started from another memory-cue checkpoint (its sha256 changed)")
+            record["seconds"].pop("5 object colour", None)
+        if not dagger.run_finished(run / colour, args.colour_iterations):
+            record["colour_from"] = start
+            timed("5 object colour", lambda: bc_curriculum.main([
+                "--run-name", colour, *data, "--init-from", policy, "--extra-data", rounds,
+                "--pretrain-iterations", str(args.colour_iterations), "--iterations", "0", "--lr", "2e-3",
+                "--lr-schedule", "cosine", "--ckpt-every", "100", "--train-only", "object_colour",
+                "--set", "policy.pointer_object_colour=True"]))
+        policy = str(run / colour / "checkpoint.pt")
+
+    # ---- 6. evaluation ---------------------------------------------------------------------
     sha = sha256_file(policy)
     ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
     on = list(args.eval_overrides)

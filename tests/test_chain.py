@@ -13,15 +13,19 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
 
     argv = ["--run-name", "smoke", "--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0",
             "--bc-iterations", "2", "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-subtasks", "2",
-            "--dagger-iterations", "2", "--dagger-workers", "1", "--cue-iterations", "1", "--eval-episodes", "1",
+            "--dagger-iterations", "2", "--dagger-workers", "1", "--cue-iterations", "1", "--colour-iterations", "1",
+            "--eval-episodes", "1",
             "--eval-subtasks", "2", "--eval-workers", "0", "--steps-per-subtask", "15",
             "--demo-dir", str(tmp_path / "demos"), "--dagger-dir", str(tmp_path / "dagger"),
             "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain")]
     record = chain.main(argv)
-    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "eval 2 x1", "eval 2 memory off x1"]
+    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "5 object colour", "eval 2 x1",
+              "eval 2 memory off x1"]
     assert list(record["seconds"]) == stages
     assert [(e["num_subtasks"], e["memory"], e["episodes"]) for e in record["evals"]] == [(2, True, 1), (2, False, 1)]
-    assert all(e["checkpoint"].endswith("smoke_cue/checkpoint.pt") for e in record["evals"])
+    assert all(e["checkpoint"].endswith("smoke_colour/checkpoint.pt") for e in record["evals"])
+    colour = json.loads((tmp_path / "runs" / "smoke_colour" / "config.json").read_text())
+    assert colour["config"]["policy"]["pointer_object_colour"] and colour["args"]["train_only"] == "object_colour"
     config = json.loads((tmp_path / "runs" / "smoke_bc" / "config.json").read_text())["config"]
     assert config["policy"]["prior_form"] == "primitives"  # the profile reached the training recipe
     assert (tmp_path / "dagger" / "smoke_dag" / "round_0").is_dir()
@@ -36,6 +40,7 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     more = chain.main([*argv, "--dagger-rounds", "2"])  # a larger budget continues the chain
     assert (tmp_path / "runs" / "smoke_dag_r1" / "metrics.csv").exists()
     assert (tmp_path / "runs" / "smoke_cue.superseded-0").is_dir()  # the cue of round 0, kept aside
+    assert (tmp_path / "runs" / "smoke_colour.superseded-0").is_dir()  # and the colour fit on it
     cue = json.loads((tmp_path / "runs" / "smoke_cue" / "config.json").read_text())["args"]
     assert cue["init_from"].endswith("smoke_dag_r1/checkpoint.pt") and cue["extra_data"].endswith("round_1")
     assert len(more["evals"]) == 4 and more["evals"][2]["sha256"] != more["evals"][0]["sha256"]
