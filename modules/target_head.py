@@ -330,8 +330,9 @@ class TargetPointer(TensorDictModuleBase):
     keys are already right. Why: traced at 3 sub-tasks (docs/RESULTS.md, session 21), in all 5
     failed validation episodes the object pointer chose a cube of another colour for most of
     ``pick_place`` (once the marker's: "put the green cube on the yellow marker" -> the yellow
-    cube); fitted alone on that checkpoint, 83% at 3 sub-tasks against 72% (100 episodes). Its keys read the raw instruction embedding, in which two colour words in one sentence
-    are hard to tell apart; the standardised embedding made the goal's colour learnable (session 13).
+    cube); fitted alone on that checkpoint, 83% at 3 sub-tasks against 72% (100 episodes). Its keys
+    read the raw instruction embedding, in which two colour words in one sentence are hard to tell
+    apart; the standardised embedding made the goal's colour learnable (session 13).
 
     ``filter=beta`` (``PolicyConfig.pointer_filter``, inference only): each pointer's logits gain beta
     times the log-probability it gave, at the previous step of the same sub-task, to the token nearest
@@ -347,8 +348,7 @@ class TargetPointer(TensorDictModuleBase):
     previous choice alone (tried first, session 21) also locked in a wrong first choice. Measured
     (session 21): beta 0.8 solved 11 of 12 validation episodes against 9, but on 100 evaluation
     episodes it scored 74% against 72%, no gain: most failures there were a wrong colour, which
-    ``object_colour`` addresses. Its state
-    rides in the env's tensordict as the memory does (``memory_primer`` registers
+    ``object_colour`` addresses. Its state rides in the env's tensordict as the memory does (``memory_primer`` registers
     ``("policy","pointer_belief"|"pointer_belief_centroid"|"pointer_belief_subtask")`` [B,2,N_o] /
     [B,N_o,3] metres, world / [B,1], the last -1 at reset); without those keys the filter is off.
 
@@ -396,6 +396,7 @@ class TargetPointer(TensorDictModuleBase):
                         ("live", "color"), ("live", "group"), ("obs", "proprio"), ("task", "text_embedding"), subtask_key]
         if goal_memory:
             self.in_keys += [("memory", "mean"), ("memory", "color"), ("memory", "existence"), ("memory", "valid")]
+            self.out_keys = list(self.out_keys) + [("policy", "goal_memory_colour")]
         # object_colour: the colour the sub-task's object should have (rgb) and how much it counts, from the text
         self.object_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if object_colour else None
         if object_colour:  # (written in training only)
@@ -403,7 +404,6 @@ class TargetPointer(TensorDictModuleBase):
         if self.filter:
             self.in_keys += [BELIEF, BELIEF_CENTROID, BELIEF_SUBTASK]
             self.out_keys = list(self.out_keys) + [("next", *BELIEF), ("next", *BELIEF_CENTROID), ("next", *BELIEF_SUBTASK)]
-            self.out_keys = list(self.out_keys) + [("policy", "goal_memory_colour")]
         # the object pointer's keys see appearance only (mean colour, height, size): instructions name
         # objects by colour, and with position in its keys it memorised the training layouts instead
         self.appearance = nn.Sequential(nn.Linear(5, dim), nn.ReLU(), nn.Linear(dim, dim))

@@ -514,3 +514,13 @@ def test_object_colour_needs_the_goal_colour_statistics():
         assert "goal_colour" in str(err)
     else:
         raise AssertionError("object_colour without goal_colour was accepted")
+
+
+def test_pointer_keys_follow_its_switches():
+    kw = dict(dim=16, text_dim=8, time_bands=4, t_max=100, goal_colour=True)
+    cue = TargetPointer(**kw, goal_memory=True)
+    assert ("policy", "goal_memory_colour") in cue.out_keys and ("memory", "mean") in cue.in_keys
+    assert not any(k[0] == "next" for k in cue.out_keys)
+    both = TargetPointer(**kw, goal_memory=True, object_colour=True, filter=0.5)
+    assert ("policy", "goal_memory_colour") in both.out_keys and ("policy", "object_attention_looks") in both.out_keys
+    assert ("next", "policy", "pointer_belief") in both.out_keys and ("policy", "pointer_belief_subtask") in both.in_keys
