@@ -27,7 +27,8 @@ of the stages and the success rates. Every training stage gets ``--profile``'s o
 A rerun with a larger budget continues the chain: ``--dagger-rounds 4`` after 3 trains round 3
 only. A finished memory-cue run that started from another checkpoint or other rounds is moved
 aside to ``<run>.superseded-<i>`` (nothing is deleted) and fitted again, as is the colour run after
-it (matched to the cue checkpoint's sha256, since the path stays), their minutes leave the total, and an evaluation counts as done only for the checkpoint's current bytes (its sha256).
+it (matched to the cue checkpoint's sha256, since the path stays); their minutes leave the total,
+and an evaluation counts as done only for the checkpoint's current bytes (its sha256).
 """
 from __future__ import annotations
 
@@ -228,7 +229,8 @@ def main(argv=None):
             move_aside(run / colour, "started from another memory-cue checkpoint (its sha256 changed)")
             record["seconds"].pop("5 object colour", None)
         if not dagger.run_finished(run / colour, args.colour_iterations):
-            record["colour_from"] = start
+            record["colour_from"] = start  # (kept before the run starts: a killed run resumes only from these bytes)
+            write_json(path, record)
             timed("5 object colour", lambda: bc_curriculum.main([
                 "--run-name", colour, *data, "--init-from", policy, "--extra-data", rounds,
                 "--pretrain-iterations", str(args.colour_iterations), "--iterations", "0", "--lr", "2e-3",
