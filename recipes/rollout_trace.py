@@ -138,9 +138,8 @@ def main(argv=None):
     args = parse_args(argv)
     from gm_rl.envs.experts import make_expert
     from gm_rl.evaluation import eval_env_factory
-    from gm_rl.policy import load_policy
-
     from gm_rl.memory_analysis import with_labeler
+    from gm_rl.policy import load_policy
 
     policy, cfg, _ = load_policy(args.checkpoint, args.overrides)
     policy = with_labeler(policy)  # (privileged labels for the trace only: the pointers never read them)

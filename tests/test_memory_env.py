@@ -81,7 +81,6 @@ def test_collector_carries_memory_and_can_drop_it(cfg):
     assert (batch["uma", "inserted"][batch["step_count"].squeeze(-1) == 0] > 0).all()  # memory emptied at reset
 
 
-
 def test_pointer_filter_state_rides_in_the_env_through_a_collector():
     """``policy.pointer_filter``: the primer carries the pointers' belief, none (-1) at reset; each
     step reads the tokens and log-probabilities of the step before, in the tau it was taken in (the
