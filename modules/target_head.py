@@ -58,6 +58,13 @@ def carried_belief(centroid: torch.Tensor, prev_centroid: torch.Tensor, prev_log
     return inherited * same_subtask.to(inherited.dtype).reshape(-1, 1, 1)
 
 
+def colour_match(colour: torch.Tensor, want: torch.Tensor) -> torch.Tensor:
+    """Logits of a predicted colour and gate (``goal_colour``, ``object_colour``): colour [B,N_o,3]
+    the tokens' mean rgb, want [B,4] (rgb, gate) -> [B,N_o], minus the gate times each token's
+    squared rgb distance to the wanted colour, times ``GOAL_COLOUR_SCALE``."""
+    return -want[:, 3:] * (colour - want[:, None, :3]).pow(2).sum(-1) * GOAL_COLOUR_SCALE
+
+
 def fourier(offset: torch.Tensor, bands: int = 4) -> torch.Tensor:
     """Offsets [B,n] in 0.1 m units -> [B, n*(2*bands+1)]: the value / CLIP and its sin, cos at octaves."""
     scales = 2.0 ** torch.arange(bands, device=offset.device, dtype=offset.dtype) * (torch.pi / (2 * CLIP))
@@ -458,8 +465,7 @@ class TargetPointer(TensorDictModuleBase):
         if self.goal_colour is not None:  # (goal_memory needs it: both read the standardised instruction)
             standard = torch.cat([(text - self.text_mean) / self.text_std, time], -1)
             want = self.goal_colour(standard)  # [B,4]: rgb, gate (start at zero)
-            miss = (colour - want[:, None, :3]).pow(2).sum(-1)  # [B,N_o]
-            looks_logits = looks_logits - want[:, 3:] * miss * GOAL_COLOUR_SCALE
+            looks_logits = looks_logits + colour_match(colour, want)
         if self.goal_memory is not None:
             want = self.goal_memory(standard)  # [B,4]: rgb, gate ([B,3] rgb with a gate of its own)
             gate = self.goal_memory_gate(standard) if self.goal_memory_gate is not None else want[:, 3:]
@@ -485,7 +491,7 @@ class TargetPointer(TensorDictModuleBase):
         object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]
         if self.object_colour is not None:  # (the constructor made sure goal_colour, and so `standard`, exists)
             want = self.object_colour(standard)  # [B,4]: rgb, gate (start at zero)
-            colour_logits = -want[:, 3:] * (colour - want[:, None, :3]).pow(2).sum(-1) * GOAL_COLOUR_SCALE  # [B,N_o]
+            colour_logits = colour_match(colour, want)  # [B,N_o]
             object_logits = object_logits + colour_logits
             if self.training:  # the colour match alone, for its own cross-entropy
                 tensordict.set(("policy", "object_attention_looks"), colour_logits.masked_fill(~mask, -1e9).softmax(-1))
