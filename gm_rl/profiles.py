@@ -9,6 +9,10 @@ Why: by session 18 the best `GM-HiddenBin-v1` policy took 21 overrides collected
 sessions, spelled in ``docs/RESULTS.md`` as shell variables defined sections apart. A name keeps
 the measured configuration one flag away. Each entry says where it was measured; every switch is
 off by default in ``gm_rl.config``, so a profile never changes what the presets mean.
+
+``INFERENCE`` holds a profile's settings for evaluation only (``recipes/chain.py`` applies them to
+its evaluations, before ``--eval-set``). They are kept out of training because a setting there also
+acts in DAgger's rollouts, and the measured chains collected those without it.
 """
 from __future__ import annotations
 
@@ -35,11 +39,31 @@ PROFILES: dict[str, list[str]] = {
     ],
 }
 
+# Evaluation-only settings of each profile (see the module docstring).
+INFERENCE: dict[str, list[str]] = {
+    # session 22: the pointers carry their previous belief (the object pointer had flickered between
+    # the two cubes of the named colour; 83% -> 90% on 100 episodes). 0.8, the only value tried, was
+    # set in session 21 before its validation episodes (seeds 30000+), not on the evaluation seeds.
+    "hiddenbin": ["policy.pointer_filter=0.8"],
+}
+
+
+def _known(name: str) -> None:
+    if name not in PROFILES:
+        raise KeyError(f"unknown --profile {name!r}; expected one of {sorted(PROFILES)} (gm_rl/profiles.py)")
+
 
 def profile_overrides(name: str) -> list[str]:
     """The overrides of profile ``name`` ("" or "none": no overrides)."""
     if name in ("", "none"):
         return []
-    if name not in PROFILES:
-        raise KeyError(f"unknown --profile {name!r}; expected one of {sorted(PROFILES)} (gm_rl/profiles.py)")
+    _known(name)
     return list(PROFILES[name])
+
+
+def profile_inference(name: str) -> list[str]:
+    """The evaluation-only overrides of profile ``name`` ("" or "none": none)."""
+    if name in ("", "none"):
+        return []
+    _known(name)
+    return list(INFERENCE.get(name, []))

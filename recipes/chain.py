@@ -17,8 +17,9 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     ``<run-name>_colour``, ``policy.pointer_object_colour``; session 21: the object pointer chose a
     cube of another colour, once the marker's, in all 5 failed validation episodes traced);
 (6) evaluation with a TorchRL ``Collector`` on ``--eval-episodes`` fresh seeds per sub-task count,
-    and with the memory off at the largest count (issue 5's contrast); ``--eval-set`` overrides
-    apply to these only (an inference setting such as ``policy.completion_threshold=0.85``).
+    and with the memory off at the largest count (issue 5's contrast). The profile's inference
+    settings (``gm_rl.profiles.INFERENCE``, e.g. ``policy.pointer_filter=0.8``), then ``--eval-set``'s,
+    apply to these only.
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates. Every training stage gets ``--profile``'s overrides
@@ -148,7 +149,7 @@ def main(argv=None):
     import evaluate
     from gm_rl.checkpoint import sha256_file
     from gm_rl.data import collect_demos
-    from gm_rl.profiles import profile_overrides
+    from gm_rl.profiles import profile_inference, profile_overrides
 
     profile_overrides(args.profile)  # an unknown profile fails before any work
     home = Path(args.chain_dir) / args.run_name
@@ -241,7 +242,7 @@ def main(argv=None):
     # ---- 6. evaluation ---------------------------------------------------------------------
     sha = sha256_file(policy)
     ks = [int(k) for k in args.eval_subtasks.split(",")] if args.eval_episodes > 0 else []
-    on = list(args.eval_overrides)
+    on = profile_inference(args.profile) + list(args.eval_overrides)
     off = [on + ["policy.memory=False"]] if args.eval_memory_off else []
     cells = [(k, sets) for k in ks for sets in [on] + (off if k == max(ks) else [])]  # memory off right after on
     for k, sets in cells:

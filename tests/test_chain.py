@@ -19,15 +19,18 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
             "--demo-dir", str(tmp_path / "demos"), "--dagger-dir", str(tmp_path / "dagger"),
             "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain")]
     record = chain.main(argv)
-    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "5 object colour", "eval 2 x1",
-              "eval 2 memory off x1"]
+    f = "policy.pointer_filter=0.8"  # the hiddenbin profile's inference setting: evaluations only
+    stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "5 object colour", f"eval 2 {f} x1",
+              f"eval 2 memory off {f} x1"]
     assert list(record["seconds"]) == stages
     assert [(e["num_subtasks"], e["memory"], e["episodes"]) for e in record["evals"]] == [(2, True, 1), (2, False, 1)]
+    assert [e["overrides"] for e in record["evals"]] == [[f], [f, "policy.memory=False"]]
     assert all(e["checkpoint"].endswith("smoke_colour/checkpoint.pt") for e in record["evals"])
     colour = json.loads((tmp_path / "runs" / "smoke_colour" / "config.json").read_text())
     assert colour["config"]["policy"]["pointer_object_colour"] and colour["args"]["train_only"] == "object_colour"
     config = json.loads((tmp_path / "runs" / "smoke_bc" / "config.json").read_text())["config"]
     assert config["policy"]["prior_form"] == "primitives"  # the profile reached the training recipe
+    assert config["policy"]["pointer_filter"] == 0.0  # and its inference setting did not
     assert (tmp_path / "dagger" / "smoke_dag" / "round_0").is_dir()
     assert "| 2 | off |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
 
@@ -47,10 +50,10 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert "(2 evaluations of superseded checkpoints" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
 
     tuned = chain.main([*argv, "--dagger-rounds", "2", "--eval-set", "policy.completion_threshold=0.9"])  # evaluations only
-    assert [e["overrides"] for e in tuned["evals"][4:]] == [["policy.completion_threshold=0.9"],
-                                                           ["policy.completion_threshold=0.9", "policy.memory=False"]]
-    assert "eval 2 memory off policy.completion_threshold=0.9 x1" in tuned["seconds"]
-    assert "| 2 | off | `policy.completion_threshold=0.9` |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+    t = "policy.completion_threshold=0.9"
+    assert [e["overrides"] for e in tuned["evals"][4:]] == [[f, t], [f, t, "policy.memory=False"]]
+    assert f"eval 2 memory off {f} {t} x1" in tuned["seconds"]
+    assert f"| 2 | off | `{f}` `{t}` |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
 
 
 def test_a_run_from_other_inputs_is_moved_aside_and_one_from_the_same_is_kept(tmp_path):

@@ -37,6 +37,18 @@ def test_unknown_profile_names_the_known_ones():
     assert profile_overrides("") == profile_overrides("none") == []
 
 
+def test_inference_settings_are_apart_from_training():
+    from bc_curriculum import parse_args, recipe_config
+    from gm_rl.profiles import INFERENCE, PROFILES, profile_inference
+
+    assert set(INFERENCE) <= set(PROFILES)
+    assert profile_inference("hiddenbin") == ["policy.pointer_filter=0.8"]
+    assert recipe_config(parse_args(["--profile", "hiddenbin"])).policy.pointer_filter == 0.0
+    assert profile_inference("") == profile_inference("none") == []
+    with pytest.raises(KeyError, match="hiddenbin"):
+        profile_inference("hidenbin")
+
+
 def test_dagger_learner_gets_the_profile_then_the_sets():
     from dagger import learner_overrides
     from gm_rl.profiles import profile_overrides
