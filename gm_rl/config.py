@@ -122,6 +122,7 @@ class PolicyConfig:
     write_every: int = 1  # k: write the memory every k steps and at completion events
     completion_source: str = "predicted"  # memory writes at "predicted" (the completion head) | "env" (ground-truth) events
     subtask_source: str = "predicted"  # tau: "predicted" (SubtaskTracker, advanced by the head) | "env" (("task","subtask"))
+    completion_confirm: int = 1  # beyond the paper: consecutive steps the completion head must fire before tau advances (1: its rising edge; SubtaskTracker)
     completion_threshold: float = 0.5  # a predicted completion is the head's probability above this (paper: the binary signal, 0.5; SubtaskTracker)
     lambda_complete: float = 1.0  # paper: lambda_c = 1.0, lambda_t = 0.1, lambda_u = 0.5
     lambda_temporal: float = 0.1

@@ -151,7 +151,7 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
         CompletionHead(d, p.completion_cues, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau),
     ] + ([TargetHead(d)] if p.lambda_target > 0 and not pointer else []) + [
         MemoryCommit(memory.mem_keys, p.write_every, p.completion_source, enabled=p.memory, threshold=p.completion_threshold),
-    ] + ([SubtaskTracker(p.completion_threshold)] if p.subtask_source == "predicted" else [])
+    ] + ([SubtaskTracker(p.completion_threshold, p.completion_confirm)] if p.subtask_source == "predicted" else [])
     policy = TensorDictSequential(*modules)
     policy.config = config
     return policy

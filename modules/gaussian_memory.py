@@ -49,12 +49,25 @@ IDENTITY_QUAT = (1.0, 0.0, 0.0, 0.0)
 
 SUBTASK = ("policy", "subtask")  # the policy's own sub-task index tau (SubtaskTracker)
 COMPLETED = ("policy", "completed")  # whether its completion head fired at the previous step
+STREAK = ("policy", "completion_streak")  # with completion_confirm > 1: the head's consecutive fires so far
+
+
+def tracker_state(cfg: Config) -> tuple[Composite, dict]:
+    """The sub-task tracker's state under ``"policy"`` and its reset values: ``("policy","subtask")``
+    int64 [1] and ``("policy","completed")`` bool [1], zero; with ``cfg.policy.completion_confirm`` > 1
+    also ``("policy","completion_streak")`` int64 [1], zero (``SubtaskTracker``)."""
+    tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
+    defaults = {SUBTASK: 0, COMPLETED: 0}
+    if cfg.policy.completion_confirm > 1:
+        tracker["completion_streak"] = Unbounded(shape=(1,), dtype=torch.int64)
+        defaults[STREAK] = 0
+    return tracker, defaults
 
 
 def memory_primer(cfg: Config) -> TensorDictPrimer:
     """A ``TensorDictPrimer`` of the policy's recurrent state, zero at reset: an empty memory of
     ``cfg.memory`` under ``("memory", ...)`` and the sub-task tracker's ``("policy","subtask")``
-    int64 [1] and ``("policy","completed")`` bool [1]; with ``cfg.policy.pointer_filter`` also the
+    int64 [1] and ``("policy","completed")`` bool [1] (``tracker_state``); with ``cfg.policy.pointer_filter`` also the
     pointers' ``("policy","pointer_belief"|"pointer_belief_centroid")`` float [2,N_o] / [N_o,3] and
     ``("policy","pointer_belief_subtask")`` int64 [1] (-1: no belief yet).
 
@@ -73,8 +86,8 @@ def memory_primer(cfg: Config) -> TensorDictPrimer:
     for key, value in empty_slot_values(spec).items():
         scalar = torch.as_tensor(value).flatten()[0].item()  # every free-slot value is constant per key,
         defaults[("memory", *((key,) if isinstance(key, str) else key))] = float(scalar)  # except quat (see tokens)
-    tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
-    defaults.update({SUBTASK: 0, COMPLETED: 0})
+    tracker, reset = tracker_state(cfg)
+    defaults.update(reset)
     if cfg.policy.pointer_filter:  # the pointers' belief at the previous step (TargetPointer), none at reset
         n_o = cfg.encoder.max_objects
         tracker["pointer_belief"] = Unbounded(shape=(2, n_o), dtype=torch.float32)

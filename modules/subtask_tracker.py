@@ -23,6 +23,15 @@ early in the second ``pick_place`` in 8 episodes, 7 of them at p = 0.55-0.78 whi
 still trying to grasp the cube; the true completions fired at p > 0.999 but for one at 0.89 (and
 one at 0.495, followed by a fire). On 100 evaluation episodes 0.85 cut the early completions from
 20 to 12 and scored 75% against 71%, within the noise.
+
+``confirm`` (``PolicyConfig.completion_confirm``, beyond the paper) is how many consecutive steps the
+head must fire before tau advances: once per run of fires, when the run reaches ``confirm`` (1, the
+default, is the rising edge above). With ``confirm`` > 1 the run's length so far is state too,
+``("policy","completion_streak")`` int64 [B,1]. Why (docs/RESULTS.md, session 22): in the validation
+traces the early completions during ``pick_place`` were single-step spikes (p 0.5-0.93 at one step
+between steps at 0.03-0.28), several on the step the object pointer jumped to a far cube, while
+training teaches the head to keep firing after a true completion under the old tau
+(``policy.stale_subtask_share``), so a true completion lasts past one step.
 """
 from __future__ import annotations
 
@@ -32,7 +41,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gm_rl.modules.gaussian_memory import COMPLETED, SUBTASK
+from gm_rl.modules.gaussian_memory import COMPLETED, STREAK, SUBTASK
 
 
 def completion_logit_threshold(threshold: float) -> float:
@@ -46,14 +55,28 @@ class SubtaskTracker(TensorDictModuleBase):
     in_keys = [SUBTASK, COMPLETED, ("policy", "completion_logit")]
     out_keys = [("next", *SUBTASK), ("next", *COMPLETED)]
 
-    def __init__(self, threshold: float = 0.5):
+    def __init__(self, threshold: float = 0.5, confirm: int = 1):
         super().__init__()
-        self.threshold = float(threshold)
+        if isinstance(confirm, bool) or not isinstance(confirm, int) or confirm < 1:
+            raise ValueError(f"PolicyConfig.completion_confirm must be an integer >= 1 (consecutive firing steps), got {confirm!r}")
+        self.threshold, self.confirm = float(threshold), confirm
         self.logit_threshold = completion_logit_threshold(threshold)
+        if confirm > 1:
+            self.in_keys = self.in_keys + [STREAK]
+            self.out_keys = self.out_keys + [("next", *STREAK)]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         fired = tensordict.get(("policy", "completion_logit")) > self.logit_threshold
-        rising = fired & ~tensordict.get(COMPLETED).bool()
+        if self.confirm == 1:
+            rising = fired & ~tensordict.get(COMPLETED).bool()
+        else:
+            streak = tensordict.get(STREAK, None)
+            if streak is None:
+                raise KeyError(f"SubtaskTracker(confirm={self.confirm}) reads {STREAK}: register it with memory_primer(cfg) "
+                               "built with the same policy.completion_confirm")
+            run = torch.where(fired, streak + 1, torch.zeros_like(streak)).clamp(max=self.confirm + 1)
+            rising = run == self.confirm  # once per run of fires
+            tensordict.set(("next", *STREAK), run)
         tau = tensordict.get(SUBTASK) + rising.long()
         count = tensordict.get(("task", "num_subtasks"), None)
         if count is not None:

@@ -45,12 +45,12 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.data import Binary, Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import TensorDictPrimer
 
 from gm_rl.config import Config, check_choice
 from gm_rl.encodings import pe_time
-from gm_rl.modules.gaussian_memory import COMPLETED, SUBTASK
+from gm_rl.modules.gaussian_memory import tracker_state
 from gm_rl.modules.uma import UMALayer
 
 BANK_KEYS = ("token", "time", "valid")
@@ -143,9 +143,9 @@ def token_memory_primer(cfg: Config) -> TensorDictPrimer:
         time=Unbounded(shape=(s,), dtype=torch.int64),
         valid=Categorical(2, shape=(s,), dtype=torch.bool),
     )
-    tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
+    tracker, reset = tracker_state(cfg)
     defaults = {("memory", k): 0 for k in BANK_KEYS}
-    defaults.update({SUBTASK: 0, COMPLETED: 0})
+    defaults.update(reset)
     return TensorDictPrimer(Composite(memory=bank, policy=tracker), default_value=defaults, expand_specs=True)
 
 

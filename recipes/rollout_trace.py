@@ -31,19 +31,23 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def pointed_bodies(attention: torch.Tensor, group: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
-    """Which body each pointer chose: attention [B,P,N_o] over object tokens, group [B,M] (each live
-    Gaussian's token, -1 none) and body [B,M] (its ground-truth body id: 0 background, -1 robot, k
-    object k-1) -> [B,P] int64, the most common body id among the Gaussians of the chosen token
-    (-2 where that token holds none)."""
-    chosen = attention.argmax(-1)  # [B,P]
-    out = torch.full(chosen.shape, -2, dtype=torch.int64)
-    for b in range(chosen.shape[0]):
-        for p in range(chosen.shape[1]):
-            ids = body[b][group[b] == chosen[b, p]]
+def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int) -> torch.Tensor:
+    """Which body each object token stands for: group [B,M] (each live Gaussian's token, -1 none) and
+    body [B,M] (its ground-truth body id: 0 background, -1 robot, k object k-1) -> [B,n] int64, the
+    most common body id among each token's Gaussians (-2 where the token holds none)."""
+    out = torch.full((group.shape[0], n), -2, dtype=torch.int64)
+    for b in range(group.shape[0]):
+        for k in range(n):
+            ids = body[b][group[b] == k]
             if ids.numel():
-                out[b, p] = torch.mode(ids.long()).values
+                out[b, k] = torch.mode(ids.long()).values
     return out
+
+
+def pointed_bodies(attention: torch.Tensor, group: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
+    """Which body each pointer chose: attention [B,P,N_o] over object tokens, group and body as
+    ``token_bodies`` -> [B,P] int64 (-2 where the chosen token holds none)."""
+    return token_bodies(group, body, attention.shape[-1]).gather(1, attention.argmax(-1))
 
 
 def body_label(body_id: int, names: list) -> str:
@@ -54,7 +58,8 @@ def body_label(body_id: int, names: list) -> str:
 def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
     """Run one episode of ``policy`` in ``env``; per step: dict of the policy's and expert's actions,
     the true and predicted offsets (0.1 m units), sub-task, tau, grasp flag, and with a
-    ``GaussianLabeler`` in the policy the bodies its pointers chose and the one the label names."""
+    ``GaussianLabeler`` in the policy the bodies its pointers chose, the one the label names and the
+    body of every valid object token (``tokens``: whether the goal's token was there to choose)."""
     from torchrl.envs.utils import step_mdp
 
     from gm_rl.modules.gaussian_memory import SUBTASK
@@ -80,10 +85,13 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
             offset_pred=None if pred is None else pred.reshape(-1).tolist(),
         )
         if pred is not None and ("live", "label", "body_id") in td.keys(True):
-            chosen = pointed_bodies(td.get(("policy", "target_attention")), td.get(("live", "group")),
-                                    td.get(("live", "label", "body_id")))[0].tolist()
+            attention, group, body = (td.get(("policy", "target_attention")), td.get(("live", "group")),
+                                      td.get(("live", "label", "body_id")))
+            chosen = pointed_bodies(attention, group, body)[0].tolist()
             named = int(target_body(td.get(("privileged", "object_pose")), td.get(("privileged", "target_pose"))).reshape(-1)[0])
-            row.update(pointed=[body_label(i, names) for i in chosen], named=body_label(named, names))
+            tokens = token_bodies(group, body, attention.shape[-1])[0][td.get(("objects", "mask"))[0].bool()].tolist()
+            row.update(pointed=[body_label(i, names) for i in chosen], named=body_label(named, names),
+                       tokens=[body_label(i, names) for i in tokens])
         rows.append(row)
         if every and t % every == 0:
             print(format_row(row))

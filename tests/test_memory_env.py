@@ -84,12 +84,13 @@ def test_collector_carries_memory_and_can_drop_it(cfg):
 def test_pointer_filter_state_rides_in_the_env_through_a_collector():
     """``policy.pointer_filter``: the primer carries the pointers' belief, none (-1) at reset; each
     step reads the tokens and log-probabilities of the step before, in the tau it was taken in (the
-    real simulator, a tiny untrained policy)."""
+    real simulator, a tiny untrained policy). ``policy.completion_confirm`` threads the completion
+    streak the same way."""
     from gm_rl.evaluation import eval_env_factory
     from gm_rl.policy import make_policy
 
     cfg = get_config("tiny").replace(**{"memory.capacity": 256, "encoder.live_gaussians": 128, "policy.pointer_hard": True,
-                                        "policy.pointer_filter": 0.8})
+                                        "policy.pointer_filter": 0.8, "policy.completion_confirm": 2})
     torch.manual_seed(0)
     policy = make_policy(cfg).eval()
     factory = eval_env_factory("GM-HiddenBin-v1", cfg, num_subtasks=2, cameras="two_view", image_size=32, seed=7,
@@ -108,3 +109,7 @@ def test_pointer_filter_state_rides_in_the_env_through_a_collector():
     torch.testing.assert_close(batch["next", "policy", "pointer_belief_centroid"], batch["objects", "centroid"])
     chosen = batch["next", "policy", "pointer_belief"].argmax(-1)
     assert torch.equal(chosen, batch["policy", "target_attention"].argmax(-1))  # the hard choice is the belief's best
+    streak, fired = batch["policy", "completion_streak"].squeeze(-1), batch["policy", "completion_logit"].squeeze(-1) > 0
+    assert (streak[first] == 0).all()
+    torch.testing.assert_close(streak[1:][same], batch["next", "policy", "completion_streak"][:-1].squeeze(-1)[same])
+    torch.testing.assert_close(batch["next", "policy", "completion_streak"].squeeze(-1), torch.where(fired, streak + 1, 0).clamp(max=3))

@@ -574,6 +574,32 @@ def test_subtask_tracker_counts_rising_edges():
     assert taus == [1, 1, 1, 1, 1]
 
 
+def test_completion_confirm_advances_once_per_run_of_consecutive_fires():
+    from gm_rl.modules.gaussian_memory import memory_primer
+    from gm_rl.modules.subtask_tracker import SubtaskTracker
+
+    tracker, taus = SubtaskTracker(confirm=2), []
+    tau, prev, streak = torch.zeros(1, 1, dtype=torch.int64), torch.zeros(1, 1, dtype=torch.bool), torch.zeros(1, 1, dtype=torch.int64)
+    for logit in [2.0, -1.0, 2.0, 2.0, 2.0, 2.0, -1.0, 2.0, 2.0]:
+        td = TensorDict({"policy": {"subtask": tau, "completed": prev, "completion_streak": streak,
+                                    "completion_logit": torch.tensor([[logit]])}}, [1])
+        td = tracker(td)
+        tau, prev, streak = (td["next", "policy", k] for k in ("subtask", "completed", "completion_streak"))
+        taus.append(tau.item())
+    assert taus == [0, 0, 0, 1, 1, 1, 1, 1, 2]  # a lone fire is ignored; a long run counts once
+    with pytest.raises(KeyError, match="completion_streak"):
+        tracker(TensorDict({"policy": {"subtask": tau, "completed": prev, "completion_logit": torch.ones(1, 1)}}, [1]))
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="completion_confirm"):
+            SubtaskTracker(confirm=bad)
+    cfg = get_config("tiny").replace(**{"policy.completion_confirm": 2})
+    assert find_module(make_policy(cfg), SubtaskTracker).confirm == 2
+    for memory_type in ("gaussian", "token2d"):
+        spec = memory_primer(cfg.replace(**{"policy.memory_type": memory_type})).primers
+        assert ("policy", "completion_streak") in spec.keys(True)
+    assert ("policy", "completion_streak") not in memory_primer(get_config("tiny")).primers.keys(True)
+
+
 def test_a_completion_threshold_ignores_a_hesitant_head():
     import math
 
