@@ -7,7 +7,8 @@ The policy is rebuilt from the config stored in the checkpoint (``make_policy``)
 are loaded after the checksum is verified. Results go to ``--out`` (default: next to the
 checkpoint, ``eval_<env>_<k>.json``, with the ``--set`` overrides appended, e.g.
 ``eval_GM-HiddenBin-v1_2_policy.memory=False.json``, so a memory-off evaluation never overwrites
-the memory-on one) and are printed as a table row.
+the memory-on one, and ``_seed<s>`` after ``<k>`` for a ``--seed`` other than the default 10000)
+and are printed as a table row.
 """
 from __future__ import annotations
 
@@ -18,6 +19,8 @@ import re
 import time
 from pathlib import Path
 
+SEED = 10_000  # the evaluation seeds of docs/RESULTS.md; a result file names any other
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -25,7 +28,7 @@ def parse_args(argv=None):
     p.add_argument("--env-id", default="GM-HiddenBin-v1")
     p.add_argument("--num-subtasks", type=int, default=3)
     p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=10_000, help="evaluation seed (demonstrations use 0..N-1)")
+    p.add_argument("--seed", type=int, default=SEED, help="evaluation seed (demonstrations use 0..N-1)")
     p.add_argument("--steps-per-subtask", type=int, default=60)
     p.add_argument("--cameras", default=None, help="default: the rig the checkpoint was trained with")
     p.add_argument("--image-size", type=int, default=None)
@@ -36,9 +39,11 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def default_out(checkpoint: str, env_id: str, num_subtasks: int, overrides) -> Path:
-    """``eval_<env>_<k>[_<override>...].json`` beside ``checkpoint`` (unsafe filename characters -> ``-``)."""
-    parts = [f"eval_{env_id}_{num_subtasks}"] + [re.sub(r"[^A-Za-z0-9._=-]", "-", o) for o in overrides]
+def default_out(checkpoint: str, env_id: str, num_subtasks: int, overrides, seed: int = SEED) -> Path:
+    """``eval_<env>_<k>[_seed<s>][_<override>...].json`` beside ``checkpoint`` (the seed only where it is
+    not the default, so the default's files keep their names; unsafe filename characters -> ``-``)."""
+    parts = [f"eval_{env_id}_{num_subtasks}"] + ([f"seed{seed}"] if seed != SEED else [])
+    parts += [re.sub(r"[^A-Za-z0-9._=-]", "-", o) for o in overrides]
     return Path(checkpoint).parent / ("_".join(parts) + ".json")
 
 
@@ -76,7 +81,7 @@ def main(argv=None):
                num_subtasks=args.num_subtasks, seed=args.seed, minutes=(time.time() - start) / 60,
                memory=cfg.policy.memory, overrides=args.overrides,
                outcomes=outcome_counts(out["episodes"], args.steps_per_subtask * args.num_subtasks))
-    path = Path(args.out) if args.out else default_out(args.checkpoint, args.env_id, args.num_subtasks, args.overrides)
+    path = Path(args.out) if args.out else default_out(args.checkpoint, args.env_id, args.num_subtasks, args.overrides, args.seed)
     tmp = path.with_name(f".{path.name}.tmp")  # atomic: a killed run leaves no half-written result
     tmp.write_text(json.dumps(out, indent=1))
     os.replace(tmp, path)

@@ -14,6 +14,9 @@ def test_an_evaluation_with_overrides_does_not_overwrite_the_plain_one():
     assert off == Path("runs/x/eval_GM-HiddenBin-v1_2_policy.memory=False.json")
     odd = evaluate_recipe.default_out("c.pt", "E", 3, ["a.b=x/y z"])
     assert "/" not in odd.name and " " not in odd.name
+    other = evaluate_recipe.default_out("runs/x/checkpoint.pt", "GM-HiddenBin-v1", 2, ["policy.memory=False"], seed=20000)
+    assert other == Path("runs/x/eval_GM-HiddenBin-v1_2_seed20000_policy.memory=False.json")  # other seeds, other files
+    assert evaluate_recipe.default_out("runs/x/checkpoint.pt", "GM-HiddenBin-v1", 2, [], seed=10000) == plain
 
 
 def test_outcome_counts_split_failures_by_how_they_ended():
