@@ -31,7 +31,10 @@ default, is the rising edge above). With ``confirm`` > 1 the run's length so far
 traces the early completions during ``pick_place`` were single-step spikes (p 0.5-0.93 at one step
 between steps at 0.03-0.28), several on the step the object pointer jumped to a far cube, while
 training teaches the head to keep firing after a true completion under the old tau
-(``policy.stale_subtask_share``), so a true completion lasts past one step.
+(``policy.stale_subtask_share``), so a true completion lasts past one step. Measured (session 22,
+with ``policy.pointer_filter=0.8``): all 14 validation episodes traced with it succeeded (10 of them
+with neither switch), but on the 100 evaluation episodes it scored 89% against the filter's 90%
+(paired: 8 won, 9 lost); several early completions fire for 2-3 steps. So it stays off.
 """
 from __future__ import annotations
 
