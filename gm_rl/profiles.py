@@ -48,22 +48,16 @@ INFERENCE: dict[str, list[str]] = {
 }
 
 
-def _known(name: str) -> None:
-    if name not in PROFILES:
-        raise KeyError(f"unknown --profile {name!r}; expected one of {sorted(PROFILES)} (gm_rl/profiles.py)")
-
-
 def profile_overrides(name: str) -> list[str]:
     """The overrides of profile ``name`` ("" or "none": no overrides)."""
     if name in ("", "none"):
         return []
-    _known(name)
+    if name not in PROFILES:
+        raise KeyError(f"unknown --profile {name!r}; expected one of {sorted(PROFILES)} (gm_rl/profiles.py)")
     return list(PROFILES[name])
 
 
 def profile_inference(name: str) -> list[str]:
     """The evaluation-only overrides of profile ``name`` ("" or "none": none)."""
-    if name in ("", "none"):
-        return []
-    _known(name)
+    profile_overrides(name)  # an unknown name fails as there
     return list(INFERENCE.get(name, []))

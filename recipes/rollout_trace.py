@@ -44,10 +44,10 @@ def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int) -> torch.Tenso
     return out
 
 
-def pointed_bodies(attention: torch.Tensor, group: torch.Tensor, body: torch.Tensor) -> torch.Tensor:
-    """Which body each pointer chose: attention [B,P,N_o] over object tokens, group and body as
+def pointed_bodies(attention: torch.Tensor, bodies: torch.Tensor) -> torch.Tensor:
+    """Which body each pointer chose: attention [B,P,N_o] over object tokens, bodies [B,N_o] their
     ``token_bodies`` -> [B,P] int64 (-2 where the chosen token holds none)."""
-    return token_bodies(group, body, attention.shape[-1]).gather(1, attention.argmax(-1))
+    return bodies.gather(1, attention.argmax(-1))
 
 
 def body_label(body_id: int, names: list) -> str:
@@ -85,11 +85,11 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
             offset_pred=None if pred is None else pred.reshape(-1).tolist(),
         )
         if pred is not None and ("live", "label", "body_id") in td.keys(True):
-            attention, group, body = (td.get(("policy", "target_attention")), td.get(("live", "group")),
-                                      td.get(("live", "label", "body_id")))
-            chosen = pointed_bodies(attention, group, body)[0].tolist()
+            attention = td.get(("policy", "target_attention"))
+            bodies = token_bodies(td.get(("live", "group")), td.get(("live", "label", "body_id")), attention.shape[-1])
+            chosen = pointed_bodies(attention, bodies)[0].tolist()
             named = int(target_body(td.get(("privileged", "object_pose")), td.get(("privileged", "target_pose"))).reshape(-1)[0])
-            tokens = token_bodies(group, body, attention.shape[-1])[0][td.get(("objects", "mask"))[0].bool()].tolist()
+            tokens = bodies[0][td.get(("objects", "mask"))[0].bool()].tolist()
             row.update(pointed=[body_label(i, names) for i in chosen], named=body_label(named, names),
                        tokens=[body_label(i, names) for i in tokens])
         rows.append(row)
