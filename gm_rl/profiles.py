@@ -42,7 +42,7 @@ PROFILES: dict[str, list[str]] = {
 # Evaluation-only settings of each profile (see the module docstring).
 INFERENCE: dict[str, list[str]] = {
     # session 22: the pointers carry their previous belief (the object pointer had flickered between
-    # the two cubes of the named colour; 83% -> 90% on 100 episodes, 85% on 100 fresh). 0.8, the only value tried, was
+    # the two cubes of the named colour; 83% -> 90% on 100 episodes, 83% -> 85% on 100 fresh). 0.8, the only value tried, was
     # set in session 21 before its validation episodes (seeds 30000+), not on the evaluation seeds.
     "hiddenbin": ["policy.pointer_filter=0.8"],
 }
