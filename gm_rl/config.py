@@ -63,11 +63,14 @@ class MemoryConfig:
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
     tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
     label: bool = True  # carry ground-truth body labels for losses and metrics
+    ghost_capacity: int = 0  # G: entries of the ghost bank, what the write retired per object (0: none;
+    #   gm_rl.memory.ghosts: GM-PutBack-v1's put-back goal is where the cube's first copy was)
+    ghost_min_chroma: float = 0.1  # only Gaussians this colourful (rgb max - min) enter the ghost bank
     token_bank: int = 64  # S: slots of the 2D token memory (policy.memory_type="token2d")
     token_consolidation: str = "fifo"  # token bank when full: "fifo" (drop the oldest) | "merge" (MemoryVLA)
 
     def spec(self) -> MemorySpec:
-        return MemorySpec(capacity=self.capacity, feature_dim=self.feature_dim, label=self.label)
+        return MemorySpec(capacity=self.capacity, feature_dim=self.feature_dim, label=self.label, ghosts=self.ghost_capacity)
 
 
 @dataclass

@@ -13,7 +13,8 @@ Keys (batch dims [B]; one batch dim, as in a rollout step):
   visibility-aware existence, ``("obs", "depth"|"intrinsics"|"cam2world")``;
 - writes ``("uma", "z_mem")`` [B,K,d_llm], ``("uma", "q_obs")`` [B,N_o,d], ``("uma", "match")`` [B,N_o,N], ``("uma", "eta")`` [B,N],
   ``("uma", "p_new")`` [B,N_o], ``("uma", "displacement")`` [B,N,3] (each slot's step at eta = 1), ``("uma", "inserted")``/``("uma", "pruned")`` [B] and
-  ``("next", "memory", ...)``.
+  ``("next", "memory", ...)``, with ``MemoryConfig.ghost_capacity`` > 0 its ghost bank
+  ``("next","memory","ghost", ...)`` updated by what the write retired (``gm_rl.memory.ghosts``).
 
 Ablation switches (``gm_rl.config`` lists the rows): ``UMAConfig.readout="decoupled"`` swaps UMA for
 ``DecoupledMemoryAttention`` (separate matching + Q-Former readout); ``MemoryConfig.soft_existence
@@ -37,6 +38,7 @@ from torchrl.envs import TensorDictPrimer
 
 from gm_rl.config import Config, check_choice
 from gm_rl.encodings import pe_time
+from gm_rl.memory.ghosts import keep_ghosts
 from gm_rl.memory.ops import object_centroid_of_slots
 from gm_rl.memory.state import empty_memory, empty_slot_values, memory_keys, memory_specs
 from gm_rl.modules.decoupled_memory_attention import DecoupledMemoryAttention
@@ -268,6 +270,8 @@ class GaussianMemory(TensorDictModuleBase):
             new_memory, stats = self.writer(
                 memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
             )
+            if mem.ghost_capacity:  # what this write removed joins the ghost bank (gm_rl.memory.ghosts)
+                new_memory = keep_ghosts(memory, new_memory, t, mem.ghost_min_chroma)
         tensordict.set(("uma", "z_mem"), out["z_mem"])
         tensordict.set(("uma", "q_obs"), out["q_obs"])  # the observation tokens after UMA (TargetPointer)
         tensordict.set(("uma", "match"), out["match"])

@@ -20,7 +20,11 @@ put the cube, by two rules:
   cube's marker, whose Gaussians the write also retires now and then while it stays where it is,
   pulls the centroid 10 cm off.)
 
-Each rule takes its ghosts of the earliest insertion step (the cube as first seen) and compares
+- **bank** (with ``--set memory.ghost_capacity=G``): the memory's own ghost bank
+  (``gm_rl.memory.ghosts``), G entries of one retired object each, as a policy reads it: the
+  earliest-created entry of the named hue that has vanished (``vanished_ghosts``).
+
+The first two rules take their ghosts of the earliest insertion step (the cube as first seen) and compares
 their median with the cube's original centre (``("privileged","goal_pos")``). The task counts a
 put-back within 2.5 cm (3D); the ghosts lie on the cube's visible surface, so their median sits
 about a half-size above its centre, and the xy error is reported too.
@@ -40,6 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import memory_quality  # noqa: E402  (the variant configs and weights, shared with this probe)
 
 TOLERANCE_CM = 2.5  # GM-PutBack-v1's goal_thresh
+RULES = ("label", "colour", "bank")  # "bank" only with memory.ghost_capacity > 0
 
 
 def parse_args(argv=None):
@@ -86,6 +91,21 @@ def vanished(ghost_mean: torch.Tensor, live_mean: torch.Tensor, radius: float) -
     return torch.cdist(ghost_mean, live_mean).min(-1).values > radius
 
 
+def bank_centre(memory, palette: torch.Tensor, colour: int, clear_radius: float = 0.03):
+    """The memory's own ghost bank (``MemoryConfig.ghost_capacity``, ``gm_rl.memory.ghosts``): the mean
+    of the earliest-created entry of palette hue ``colour`` that has vanished (no live Gaussian of its
+    rgb within ``clear_radius``), and its Gaussian count; (None, 0) when there is none. memory: [] with
+    a ghost bank of G entries."""
+    from gm_rl.memory.ghosts import vanished_ghosts
+
+    bank = memory.get("ghost")
+    select = vanished_ghosts(memory.unsqueeze(0), clear_radius)[0] & (palette_hue_class(bank.get("color"), palette) == colour)
+    if not bool(select.any()):
+        return None, 0
+    first = torch.where(select, bank.get("t_created"), torch.iinfo(torch.int64).max).argmin()
+    return bank.get("mean")[first], int(bank.get("count")[first])
+
+
 def replay_ghosts(stream, episode, at: set):
     """Replay ``episode`` [T] through ``stream`` from an empty memory, keeping every retired
     Gaussian, up to the last step in ``at``. Yields (t, ghosts, memory) at each step t in ``at``:
@@ -121,8 +141,10 @@ def put_back_rows(stream, episode, palette: torch.Tensor, episode_index: int, cl
         live = memory.get("mean")[memory.get("valid") & (palette_hue_class(memory.get("color"), palette) == colour)]
         hue = palette_hue_class(ghosts["color"], palette) == colour
         rules = dict(label=ghosts["body"] == body, colour=hue & vanished(ghosts["mean"], live, clear_radius))
-        for rule, select in rules.items():
-            centre, n = earliest_centre(ghosts["mean"], ghosts["t_created"], select)
+        centres = {rule: earliest_centre(ghosts["mean"], ghosts["t_created"], select) for rule, select in rules.items()}
+        if ("ghost", "valid") in memory.keys(True):
+            centres["bank"] = bank_centre(memory, palette, colour, clear_radius)
+        for rule, (centre, n) in centres.items():
             row[f"{rule}_n"] = n
             row[f"{rule}_cm"] = None if centre is None else float((centre - goal).norm() * 100)
             row[f"{rule}_xy_cm"] = None if centre is None else float((centre - goal)[:2].norm() * 100)
@@ -170,7 +192,7 @@ def main(argv=None):
     for i in tqdm(indices, desc="replaying"):
         rows += put_back_rows(stream, dataset.episode(i), palette, i, args.clear_radius)
     result = dict(checkpoint=args.checkpoint, demo_dir=args.demo_dir, overrides=args.overrides, rows=rows,
-                  summary={rule: summary(rows, rule) for rule in ("label", "colour")})
+                  summary={rule: summary(rows, rule) for rule in RULES if rows and f"{rule}_cm" in rows[0]})
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"ghost_probe_{env_id}.json").write_text(json.dumps(result, indent=1))

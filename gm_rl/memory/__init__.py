@@ -2,6 +2,7 @@
 
 See :mod:`gm_rl.memory.state` for the keys and :mod:`gm_rl.memory.ops` for the operations.
 """
+from .ghosts import chroma, keep_ghosts, retired_objects, vanished_ghosts
 from .ops import (
     cap,
     cov_vec6,
@@ -26,6 +27,7 @@ from .ops import (
 )
 from .state import (
     ATTRIBUTE_KEYS,
+    GHOST_KEYS,
     LABEL_KEYS,
     METADATA_KEYS,
     MemoryCheckError,
@@ -43,6 +45,7 @@ __all__ = [
     "ATTRIBUTE_KEYS",
     "METADATA_KEYS",
     "LABEL_KEYS",
+    "GHOST_KEYS",
     "memory_keys",
     "empty_memory",
     "empty_slot_values",
@@ -68,4 +71,8 @@ __all__ = [
     "soft_aggregate",
     "soft_displacement",
     "surface_displacement",
+    "chroma",
+    "retired_objects",
+    "keep_ghosts",
+    "vanished_ghosts",
 ]

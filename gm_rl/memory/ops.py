@@ -119,11 +119,14 @@ def num_live(memory: TensorDictBase) -> torch.Tensor:
 
 def reset_slots(memory: TensorDictBase, free: torch.Tensor) -> TensorDictBase:
     """Return a copy of ``memory`` where the slots in ``free`` [*B, N] bool hold the empty values
-    (valid False, existence 0, object_id -1, quat identity, label/body_id -1, rest 0)."""
+    (valid False, existence 0, object_id -1, quat identity, label/body_id -1, rest 0). The ghost
+    bank (``ghost/...``, one entry per retired object, not per slot) is left as it is."""
     fill = empty_slot_values(feature_dim=memory.get("feature").shape[-1], device=free.device)
 
     def _reset(key, x):
         k = key if len(key) > 1 else key[0]
+        if key[0] == "ghost":
+            return x
         if k not in fill:
             return torch.where(_bcast_slot(free, x), torch.zeros((), dtype=x.dtype, device=x.device), x)
         return torch.where(_bcast_slot(free, x), fill[k].to(x.dtype), x)

@@ -26,11 +26,26 @@ key                    shape               dtype      meaning
 ``valid``              [*B, N]             bool       slot holds a live Gaussian
 ``label/body_id``      [*B, N]             int64      (optional) ground-truth body, -1 = none
 ``label/body_coords``  [*B, N, 3]          float32    (optional) body-frame coordinates, metres
+``ghost/mean``         [*B, G, 3]          float32    (optional) a retired object's mean position, metres
+``ghost/color``        [*B, G, 3]          float32    (optional) its mean rgb in [0, 1]
+``ghost/count``        [*B, G]             int64      (optional) how many of its Gaussians retired
+``ghost/t_created``    [*B, G]             int64      (optional) the object's insertion step
+``ghost/t_retired``    [*B, G]             int64      (optional) the step its last Gaussian retired
+``ghost/object_id``    [*B, G]             int64      (optional) its memory object id, -1 when free
+``ghost/valid``        [*B, G]             bool       (optional) the ghost slot holds a retired object
 =====================  ==================  =========  =============================================
 
 ``*B`` is any leading batch shape (``[B]`` in a rollout, ``[B, T]`` in training); the TensorDict's
 ``batch_size`` is ``*B`` (the slot dimension N is *not* a batch dimension).  The ``label``
 entries are supervision only: losses and metrics read them, policies must not.
+
+The ``ghost`` entries (``MemorySpec.ghosts`` = G > 0, ``MemoryConfig.ghost_capacity``) are the
+*ghost bank*: what the write removed, one entry per memory object, kept by
+:func:`gm_rl.memory.ghosts.keep_ghosts`. Why: ``GM-PutBack-v1``'s goal is a place that nothing in
+the scene marks any more; the memory's first copy of the cube marked it until the write retired it
+(``docs/RESULTS.md``, the PutBack section: the retired copies put the cube within 2.5 cm in 12 of
+12 put-backs). Slot operations (:func:`gm_rl.memory.ops.reset_slots`, ``insert``, ``prune``, ``cap``)
+leave the bank alone.
 """
 from __future__ import annotations
 
@@ -47,6 +62,7 @@ __all__ = [
     "ATTRIBUTE_KEYS",
     "METADATA_KEYS",
     "LABEL_KEYS",
+    "GHOST_KEYS",
     "memory_keys",
     "empty_memory",
     "empty_slot_values",
@@ -67,6 +83,10 @@ METADATA_KEYS: Tuple[str, ...] = (
 )
 # Optional supervision labels (nested under "label").
 LABEL_KEYS: Tuple[Tuple[str, str], ...] = (("label", "body_id"), ("label", "body_coords"))
+# Optional ghost bank (nested under "ghost"): per retired memory object, not per slot.
+GHOST_KEYS: Tuple[Tuple[str, str], ...] = tuple(
+    ("ghost", k) for k in ("mean", "color", "count", "t_created", "t_retired", "object_id", "valid")
+)
 
 BatchSize = Union[int, Sequence[int], torch.Size]
 
@@ -79,20 +99,25 @@ class MemorySpec:
         capacity: N, the fixed number of slots (the paper's cap, 32768 in the "paper" preset).
         feature_dim: F, width of ``feature`` (h_i).
         label: whether the ``label/body_id`` and ``label/body_coords`` supervision entries exist.
+        ghosts: G, the ghost bank's number of entries (0: no ``ghost/...`` keys).
     """
 
     capacity: int
     feature_dim: int
     label: bool = True
+    ghosts: int = 0
 
     def __post_init__(self) -> None:
         if int(self.capacity) <= 0:
             raise ValueError(f"MemorySpec.capacity must be positive, got {self.capacity}")
         if int(self.feature_dim) < 0:
             raise ValueError(f"MemorySpec.feature_dim must be >= 0, got {self.feature_dim}")
+        if int(self.ghosts) < 0:
+            raise ValueError(f"MemorySpec.ghosts (MemoryConfig.ghost_capacity) must be >= 0, got {self.ghosts}")
 
     def trailing_shapes(self) -> Dict[Union[str, Tuple[str, str]], Tuple[Tuple[int, ...], torch.dtype]]:
-        """Per-key (shape after the batch dims, dtype); the first entry of each shape is N."""
+        """Per-key (shape after the batch dims, dtype); the first entry of each shape is N (G for the
+        ``ghost`` keys)."""
         n, f = int(self.capacity), int(self.feature_dim)
         out: Dict = {
             "mean": ((n, 3), torch.float32),
@@ -111,6 +136,14 @@ class MemorySpec:
         if self.label:
             out[("label", "body_id")] = ((n,), torch.int64)
             out[("label", "body_coords")] = ((n, 3), torch.float32)
+        g = int(self.ghosts)
+        if g:
+            out.update({
+                ("ghost", "mean"): ((g, 3), torch.float32), ("ghost", "color"): ((g, 3), torch.float32),
+                ("ghost", "count"): ((g,), torch.int64), ("ghost", "t_created"): ((g,), torch.int64),
+                ("ghost", "t_retired"): ((g,), torch.int64), ("ghost", "object_id"): ((g,), torch.int64),
+                ("ghost", "valid"): ((g,), torch.bool),
+            })
         return out
 
 
@@ -135,7 +168,8 @@ def empty_slot_values(
     """The value one free slot holds, per key (shape = per-slot trailing shape, no N, no batch).
 
     mean/log_scale/color/opacity/feature/timestamps/subtask/body_coords = 0, quat = (1, 0, 0, 0)
-    (identity, wxyz), object_id = -1, existence = 0, valid = False, label/body_id = -1.
+    (identity, wxyz), object_id = -1, existence = 0, valid = False, label/body_id = -1; with
+    ``spec.ghosts`` also the free ghost entry's (ghost/object_id = -1, ghost/valid = False, rest 0).
     Used by :func:`empty_memory` and by the ops that free slots; also suitable as per-leaf fill
     values for a ``TensorDictPrimer``.
     """
@@ -162,7 +196,29 @@ def empty_slot_values(
     if spec is not None and not spec.label:
         out.pop(("label", "body_id"))
         out.pop(("label", "body_coords"))
+    if spec is not None and spec.ghosts:
+        out.update({
+            ("ghost", "mean"): torch.zeros(3, dtype=torch.float32, **kw),
+            ("ghost", "color"): torch.zeros(3, dtype=torch.float32, **kw),
+            **{("ghost", k): torch.zeros((), dtype=torch.int64, **kw) for k in ("count", "t_created", "t_retired")},
+            ("ghost", "object_id"): torch.full((), -1, dtype=torch.int64, **kw),
+            ("ghost", "valid"): torch.zeros((), dtype=torch.bool, **kw),
+        })
     return out
+
+
+def _nest(leaves: Dict, make):
+    """Top-level leaves of ``leaves`` {key: value} and its nested ones grouped {"label": {...}, ...},
+    each group made into a sub-container by ``make(dict)``."""
+    top: Dict = {}
+    groups: Dict = {}
+    for key, value in leaves.items():
+        if isinstance(key, tuple):
+            groups.setdefault(key[0], {})[key[1]] = value
+        else:
+            top[key] = value
+    top.update({name: make(group) for name, group in groups.items()})
+    return top
 
 
 def empty_memory(spec: MemorySpec, batch_size: BatchSize, device=None) -> TensorDict:
@@ -176,23 +232,13 @@ def empty_memory(spec: MemorySpec, batch_size: BatchSize, device=None) -> Tensor
     Returns:
         TensorDict with ``batch_size=*B`` and the keys of the module docstring, every slot free
         (``valid`` False, ``existence`` 0, ``object_id`` -1, ``quat`` identity (1,0,0,0), the rest 0,
-        ``label/body_id`` -1).
+        ``label/body_id`` -1), and an empty ghost bank when ``spec.ghosts``.
     """
     b = _batch_tuple(batch_size)
-    n = int(spec.capacity)
     fill = empty_slot_values(spec, device=device)
-    data: Dict = {}
-    label: Dict = {}
-    for key, v in fill.items():
-        t = v.expand(b + (n,) + tuple(v.shape)).clone()
-        if isinstance(key, tuple):
-            label[key[1]] = t
-        else:
-            data[key] = t
-    td = TensorDict(data, batch_size=b, device=device)
-    if spec.label:
-        td.set("label", TensorDict(label, batch_size=b, device=device))
-    return td
+    shapes = spec.trailing_shapes()
+    data = {key: v.expand(b + shapes[key][0]).clone() for key, v in fill.items()}
+    return TensorDict(_nest(data, lambda group: TensorDict(group, batch_size=b, device=device)), batch_size=b, device=device)
 
 
 def memory_specs(spec: MemorySpec, batch_size: BatchSize, device=None) -> Composite:
@@ -209,23 +255,15 @@ def memory_specs(spec: MemorySpec, batch_size: BatchSize, device=None) -> Compos
     """
     b = _batch_tuple(batch_size)
     leaves: Dict = {}
-    label: Dict = {}
     for key, (shape, dtype) in spec.trailing_shapes().items():
         full = b + shape
         if dtype == torch.bool:
-            s = Categorical(2, shape=full, dtype=torch.bool, device=device)
+            leaves[key] = Categorical(2, shape=full, dtype=torch.bool, device=device)
         elif key == "existence":
-            s = Bounded(0.0, 1.0, shape=full, dtype=dtype, device=device)
+            leaves[key] = Bounded(0.0, 1.0, shape=full, dtype=dtype, device=device)
         else:
-            s = Unbounded(shape=full, dtype=dtype, device=device)
-        if isinstance(key, tuple):
-            label[key[1]] = s
-        else:
-            leaves[key] = s
-    comp = Composite(leaves, shape=b, device=device)
-    if spec.label:
-        comp["label"] = Composite(label, shape=b, device=device)
-    return comp
+            leaves[key] = Unbounded(shape=full, dtype=dtype, device=device)
+    return Composite(_nest(leaves, lambda group: Composite(group, shape=b, device=device)), shape=b, device=device)
 
 
 def _fmt(key) -> str:
@@ -266,10 +304,10 @@ def check_memory(td: TensorDictBase, spec: MemorySpec, *, strict: bool = True) -
             raise MemoryCheckError(
                 f"memory has unexpected key(s) {extra}; expected exactly {[_fmt(k) for k in expected]}"
             )
-    valid = td.get("valid")
     for key, (shape, dtype) in expected.items():
         if not dtype.is_floating_point:
             continue
+        valid = td.get(("ghost", "valid") if isinstance(key, tuple) and key[0] == "ghost" else "valid")
         x = td.get(key)
         bad = ~torch.isfinite(x)
         if x.dim() > valid.dim():
@@ -288,5 +326,5 @@ def check_memory(td: TensorDictBase, spec: MemorySpec, *, strict: bool = True) -
             f"[{float(e.min()):.4g}, {float(e.max()):.4g}]"
         )
     oid = td.get("object_id")
-    if bool((valid & (oid < 0)).any()):
+    if bool((td.get("valid") & (oid < 0)).any()):
         raise MemoryCheckError("memory key 'object_id': expected >= 0 in valid slots, got a negative id")
