@@ -258,8 +258,10 @@ class SequenceBC:
                 centroid, tokens = td.get(("objects", "centroid")), looks.shape[-1]
                 colour = pool_objects(td.get(("live", "color")).to(centroid.dtype), td.get(("live", "group")), tokens)
                 goal = goal.reshape(-1)
-                apart = looks_apart(colour, centroid, td.get(("objects", "mask")), goal)
-                looks_goal = torch.where(apart, goal, torch.full_like(goal, -1))
+                # a ghost's goal (a label >= N_o, TargetPointer(ghosts=True)) has no looks-only label
+                on_token = torch.where(goal < tokens, goal, torch.full_like(goal, -1))
+                apart = looks_apart(colour, centroid, td.get(("objects", "mask")), on_token)
+                looks_goal = torch.where(apart, on_token, torch.full_like(goal, -1))
             num, den = pointer_loss(td.get(("policy", "target_offset")), td.get("target_offset"),
                                     td.get(("policy", "target_attention")), td.get("target_slot", None), mask, parts=True,
                                     goal=goal, goal_looks=looks, looks_goal=looks_goal, looks_weight=p.pointer_goal_token_dropout,

@@ -155,6 +155,7 @@ class PolicyConfig:
     lambda_object_colour: float = 1.0  # weight of that colour match's own cross-entropy on the object's token (pointer_object_colour)
     pointer_filter: float = 0.0  # beyond the paper: at inference each pointer's logits gain this times its previous step's log-probabilities, tokens matched by position, within a sub-task (TargetPointer; 0: off)
     pointer_filter_radius: float = 0.04  # metres: how near a token's centroid must lie to last step's token to inherit its belief
+    pointer_ghosts: bool = False  # beyond the paper: the memory's ghost bank entries of a vanished colour are goal candidates too (TargetPointer; needs memory.ghost_capacity > 0)
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
     insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)

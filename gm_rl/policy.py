@@ -130,6 +130,10 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     if p.lambda_goal_memory_colour > 0 and not (pointer and p.pointer_goal_memory):
         raise ValueError("PolicyConfig.lambda_goal_memory_colour > 0 trains the colour of the pointer's memory cue: "
                          "set pointer_goal_memory=True (with target_head='pointer')")
+    if p.pointer_ghosts and not (pointer and config.memory.ghost_capacity > 0):
+        raise ValueError("PolicyConfig.pointer_ghosts=True points at the memory's ghost bank: set memory.ghost_capacity > 0 "
+                         f"and target_head='pointer' (got memory.ghost_capacity={config.memory.ghost_capacity}, "
+                         f"target_head={p.target_head!r})")
     if p.completion_cues and not pointer:
         raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer', "
                          f"lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, {p.lambda_target}, {p.memory_type!r})")
@@ -141,7 +145,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                         goal_dropout_aux=p.pointer_goal_dropout_aux, goal_memory=p.pointer_goal_memory,
                         goal_memory_sharpness=p.pointer_goal_memory_sharpness,
                         goal_memory_colour_label=p.lambda_goal_memory_colour > 0, filter=p.pointer_filter,
-                        filter_radius=p.pointer_filter_radius, object_colour=p.pointer_object_colour)] if pointer else []) + [
+                        filter_radius=p.pointer_filter_radius, object_colour=p.pointer_object_colour,
+                        ghosts=p.pointer_ghosts)] if pointer else []) + [
         Backbone(d, config.uma.text_dim, make_backbone_core(config), use_memory=True,
                  extra_keys=[("policy", "z_target")] if pointer else []),
     ] + ([make_prior(config, tau)] if prior else []) + [

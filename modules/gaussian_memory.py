@@ -91,7 +91,7 @@ def memory_primer(cfg: Config) -> TensorDictPrimer:
     tracker, reset = tracker_state(cfg)
     defaults.update(reset)
     if cfg.policy.pointer_filter:  # the pointers' belief at the previous step (TargetPointer), none at reset
-        n_o = cfg.encoder.max_objects
+        n_o = cfg.encoder.max_objects + (cfg.memory.ghost_capacity if cfg.policy.pointer_ghosts else 0)  # the candidates
         tracker["pointer_belief"] = Unbounded(shape=(2, n_o), dtype=torch.float32)
         tracker["pointer_belief_centroid"] = Unbounded(shape=(n_o, 3), dtype=torch.float32)
         tracker["pointer_belief_subtask"] = Unbounded(shape=(1,), dtype=torch.int64)

@@ -181,6 +181,35 @@ def named_colour(instructions, colours: dict) -> tuple[torch.Tensor, torch.Tenso
     return rgb, has
 
 
+GHOST_KEYS = ("mean", "color", "count", "t_created", "valid")  # the ghost bank's keys the goal pointer reads
+GHOST_FEATURES = 11  # width of ghost_features
+
+
+def ghost_candidates(memory: TensorDictBase, radius: float = 0.03):
+    """The ghost bank's entries a goal pointer may choose (``TargetPointer(ghosts=True)``): memory
+    [B] with a bank of G entries (``gm_rl.memory.ghosts``) -> mean [B,G,3] metres world, color [B,G,3],
+    count and t_created [B,G], mask [B,G] bool: valid entries whose colour no live Gaussian keeps
+    within ``radius`` (``vanished_ghosts``: the cube's original place once it moved; its marker's
+    retired pieces do not count, since the marker keeps its colour where it is)."""
+    from gm_rl.memory.ghosts import vanished_ghosts
+
+    bank = memory.get("ghost")
+    mask = bank.get("valid").bool() & vanished_ghosts(memory, radius)
+    return bank.get("mean"), bank.get("color"), bank.get("count"), bank.get("t_created"), mask
+
+
+def ghost_features(colour: torch.Tensor, mean: torch.Tensor, count: torch.Tensor, t_created: torch.Tensor,
+                   t_max: int) -> torch.Tensor:
+    """What the goal keys of ghosts see: colour [B,G,3], mean [B,G,3] metres, count, t_created [B,G]
+    -> [B,G,11]: rgb, ``hue_features``, 10 x height, log count / 5, creation step / t_max, and a 1
+    (the term that tells a ghost from a live token: "back where it was" names a place, not a body).
+    The creation step lets the key prefer the copy first seen: a cube in transit retires later copies
+    of its colour along the way (``recipes/ghost_probe.py``'s bank rule takes the earliest)."""
+    dtype = colour.dtype
+    return torch.cat([colour, hue_features(colour), mean[..., 2:] * 10, (count.to(dtype).unsqueeze(-1) + 1).log() / 5,
+                      t_created.to(dtype).unsqueeze(-1) / max(int(t_max), 1), torch.ones_like(colour[..., :1])], -1)
+
+
 def hue_features(colour: torch.Tensor) -> torch.Tensor:
     """Colour [..., 3] rgb in [0, 1] -> [..., 4]: chroma * (cos, sin) of the hue, chroma, value.
 
@@ -359,10 +388,22 @@ class TargetPointer(TensorDictModuleBase):
     ``("policy","pointer_belief"|"pointer_belief_centroid"|"pointer_belief_subtask")`` [B,2,N_o] /
     [B,N_o,3] metres, world / [B,1], the last -1 at reset); without those keys the filter is off.
 
+    ``ghosts=True`` (``PolicyConfig.pointer_ghosts``, needs ``MemoryConfig.ghost_capacity`` = G > 0): the
+    goal may also point at the memory's ghost bank (``gm_rl.memory.ghosts``), the entries whose colour no
+    live Gaussian keeps near them (``ghost_candidates``). Why: "put the red cube back where it was" names a
+    place nothing in the scene marks, so no observation token stands for it; the geometric write retired
+    the cube's first copy there, and replayed through expert demonstrations the earliest vanished ghost
+    of the named colour lay within 2.5 cm (xy) of the original centre in 12 of 12 put-backs (docs/RESULTS.md,
+    session 20). A ghost's key is an MLP of ``ghost_features`` (colour, hue, height, size, creation step),
+    scored by the goal query and matched to ``goal_colour``'s colour as tokens are; the object pointer never
+    chooses one. The candidates are then C = N_o + G: ``target_attention`` and the filter's belief are
+    [B,2,C], the offsets use the ghosts' means. Reads ``("memory","ghost",k)`` for ``GHOST_KEYS`` and
+    ``("memory","mean"|"color"|"valid")``.
+
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
     [B,D_text] and tau [B,1]; writes ``("policy","target_offset")`` [B,6] (object - TCP, goal - TCP, in
-    0.1 m units), ``("policy","target_attention")`` [B,2,N_o] and ``("policy","z_target")`` [B,1,d].
+    0.1 m units), ``("policy","target_attention")`` [B,2,N_o] ([B,2,C] with ghosts) and ``("policy","z_target")`` [B,1,d].
     """
 
     out_keys = [("policy", "target_offset"), ("policy", "target_attention"), ("policy", "z_target")]
@@ -372,8 +413,10 @@ class TargetPointer(TensorDictModuleBase):
                  goal_token_dropout: float = 0.0, goal_colour: bool = False, goal_dropout_aux: bool = False,
                  goal_memory: bool = False, goal_memory_sharpness: float = MEMORY_CUE_SHARPNESS,
                  goal_memory_colour_label: bool = False, filter: float = 0.0, filter_radius: float = 0.04,
-                 object_colour: bool = False):
+                 object_colour: bool = False, ghosts: bool = False, ghost_radius: float = 0.03):
         super().__init__()
+        if ghosts and not ghost_radius > 0:
+            raise ValueError(f"TargetPointer: ghost_radius must be > 0 metres, got {ghost_radius}")
         if object_colour and not goal_colour:
             raise ValueError("TargetPointer(object_colour=True) reads the instruction standardised by goal_colour's statistics: "
                              "set goal_colour=True too (PolicyConfig.pointer_goal_colour)")
@@ -408,6 +451,12 @@ class TargetPointer(TensorDictModuleBase):
         self.object_colour = _zero_mlp(text_dim + 2 * time_bands, 4, hidden=dim) if object_colour else None
         if object_colour:  # (written in training only)
             self.out_keys = list(self.out_keys) + [("policy", "object_attention_looks")]
+        # ghosts: the ghost bank's vanished entries join the goal's candidates, with keys of their own
+        self.ghost_radius = float(ghost_radius)
+        self.ghost_key = nn.Sequential(nn.Linear(GHOST_FEATURES, dim), nn.ReLU(), nn.Linear(dim, dim)) if ghosts else None
+        if ghosts:
+            wanted = [("memory", "ghost", k) for k in GHOST_KEYS] + [("memory", "mean"), ("memory", "color"), ("memory", "valid")]
+            self.in_keys += [k for k in wanted if k not in self.in_keys]
         if self.filter:
             self.in_keys += [BELIEF, BELIEF_CENTROID, BELIEF_SUBTASK]
             self.out_keys = list(self.out_keys) + [("next", *BELIEF), ("next", *BELIEF_CENTROID), ("next", *BELIEF_SUBTASK)]
@@ -464,8 +513,8 @@ class TargetPointer(TensorDictModuleBase):
             looks_logits = (queries[:, 1:] * self.goal_looks(appearance)).sum(-1) / d ** 0.5
         if self.goal_colour is not None:  # (goal_memory needs it: both read the standardised instruction)
             standard = torch.cat([(text - self.text_mean) / self.text_std, time], -1)
-            want = self.goal_colour(standard)  # [B,4]: rgb, gate (start at zero)
-            looks_logits = looks_logits + colour_match(colour, want)
+            goal_want = self.goal_colour(standard)  # [B,4]: rgb, gate (start at zero)
+            looks_logits = looks_logits + colour_match(colour, goal_want)
         if self.goal_memory is not None:
             want = self.goal_memory(standard)  # [B,4]: rgb, gate ([B,3] rgb with a gate of its own)
             gate = self.goal_memory_gate(standard) if self.goal_memory_gate is not None else want[:, 3:]
@@ -483,12 +532,19 @@ class TargetPointer(TensorDictModuleBase):
         elif self.training and self.goal_token_dropout > 0:  # per sample: the goal found by its looks alone
             keep = torch.rand(b, 1, device=tokens.device) >= self.goal_token_dropout
             token_logits = token_logits * keep.to(token_logits.dtype)
+        goal_logits = (token_logits + looks_logits).masked_fill(~mask, -1e9)  # [B,N_o]
+        candidates = centroid  # [B,C,3] metres world: what the goal may point at (C = N_o, + G with ghosts)
+        if self.ghost_key is not None:
+            ghost_logits, ghost_mean = self._ghost_logits(tensordict, queries, goal_want if self.goal_colour is not None else None)
+            goal_logits = torch.cat([goal_logits, ghost_logits], -1)
+            candidates = torch.cat([centroid, ghost_mean], 1)
+        c = candidates.shape[1]
         filtering = self.filter and not self.training and tensordict.get(BELIEF, None) is not None
-        bonus = self._carried(tensordict, centroid, tau) if filtering else centroid.new_zeros(b, 2, n)  # [B,2,N_o]
-        goal_logits = (token_logits + looks_logits + bonus[:, 1]).masked_fill(~mask, -1e9)
+        bonus = self._carried(tensordict, candidates, tau) if filtering else centroid.new_zeros(b, 2, c)  # [B,2,C]
+        goal_logits = goal_logits + bonus[:, 1]
         if self.relation is not None:
-            looks = looks + self.relation(fourier(self._goal_distance(goal_logits.softmax(-1), centroid)))
-        object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0]
+            looks = looks + self.relation(fourier(self._goal_distance(goal_logits.softmax(-1), candidates, centroid)))
+        object_logits = (queries[:, :1] * looks).sum(-1) / d ** 0.5 + bonus[:, 0, :n]
         if self.object_colour is not None:  # (the constructor made sure goal_colour, and so `standard`, exists)
             want = self.object_colour(standard)  # [B,4]: rgb, gate (start at zero)
             colour_logits = colour_match(colour, want)  # [B,N_o]
@@ -496,17 +552,19 @@ class TargetPointer(TensorDictModuleBase):
             if self.training:  # the colour match alone, for its own cross-entropy
                 tensordict.set(("policy", "object_attention_looks"), colour_logits.masked_fill(~mask, -1e9).softmax(-1))
         object_logits = object_logits.masked_fill(~mask, -1e9)
-        logits = torch.stack([object_logits, goal_logits], 1)  # [B,2,N_o]
-        attention = logits.softmax(-1)  # [B,2,N_o]
+        if c > n:  # the object is a body: ghosts are goals only
+            object_logits = torch.cat([object_logits, object_logits.new_full((b, c - n), -1e9)], -1)
+        logits = torch.stack([object_logits, goal_logits], 1)  # [B,2,C]
+        attention = logits.softmax(-1)  # [B,2,C]
         if self.hard and not self.training:
             # a softmax mix puts a share of the offset on other tokens: 5% on a token 40 cm away is 2 cm
-            attention = torch.nn.functional.one_hot(attention.argmax(-1), n).to(attention.dtype)
+            attention = torch.nn.functional.one_hot(attention.argmax(-1), c).to(attention.dtype)
         if filtering:  # this step's belief, for the next
             belief = logits.log_softmax(-1).clamp(min=BELIEF_FLOOR)
             tensordict.set(("next", *BELIEF), belief.to(tensordict.get(BELIEF).dtype))
-            tensordict.set(("next", *BELIEF_CENTROID), centroid.to(tensordict.get(BELIEF_CENTROID).dtype))
+            tensordict.set(("next", *BELIEF_CENTROID), candidates.to(tensordict.get(BELIEF_CENTROID).dtype))
             tensordict.set(("next", *BELIEF_SUBTASK), tau.reshape(b, 1).to(torch.int64))
-        rel = ((centroid - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,N_o,3]
+        rel = ((candidates - tcp.unsqueeze(1)) / UNIT).clamp(-CLIP, CLIP)  # [B,C,3]
         offset = (attention @ rel).reshape(b, 6) + self.correction(cond)
         features = fourier(offset)
         tensordict.set(("policy", "target_offset"), offset)
@@ -543,10 +601,22 @@ class TargetPointer(TensorDictModuleBase):
         prev = tensordict.get(BELIEF_CENTROID).to(centroid.dtype)
         return self.filter * carried_belief(centroid, prev, tensordict.get(BELIEF).to(centroid.dtype), same, self.filter_radius)
 
+    def _ghost_logits(self, tensordict: TensorDictBase, queries: torch.Tensor, want: torch.Tensor | None):
+        """The goal logits of the ghost bank's entries [B,G] (-1e9 where ``ghost_candidates`` masks them)
+        and their means [B,G,3] metres world. ``want`` [B,4]: ``goal_colour``'s rgb and gate, matched
+        as for the tokens (a put-back names its cube's colour), or None."""
+        mean, colour, count, t_created, keep = ghost_candidates(tensordict.get("memory"), self.ghost_radius)
+        mean, colour = mean.to(queries.dtype), colour.to(queries.dtype)
+        keys = self.ghost_key(ghost_features(colour, mean, count, t_created, self.t_max))  # [B,G,d]
+        logits = (queries[:, 1:] * keys).sum(-1) / queries.shape[-1] ** 0.5
+        if want is not None:
+            logits = logits + colour_match(colour, want)
+        return logits.masked_fill(~keep, -1e9), mean
+
     @staticmethod
-    def _goal_distance(goal_attention: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:
-        """Each token's xy distance to the goal the pointer chose: goal_attention [B,N_o], centroid
-        [B,N_o,3] metres -> [B,N_o,1] in 0.1 m units. The goal estimate is detached: the object
-        choice adapts to the goal, not the goal to the object."""
-        goal = (goal_attention.detach().unsqueeze(-1) * centroid).sum(1, keepdim=True)  # [B,1,3]
+    def _goal_distance(goal_attention: torch.Tensor, candidates: torch.Tensor, centroid: torch.Tensor) -> torch.Tensor:
+        """Each token's xy distance to the goal the pointer chose: goal_attention [B,C] over candidates
+        [B,C,3] metres (the tokens, then any ghosts), centroid [B,N_o,3] metres -> [B,N_o,1] in 0.1 m
+        units. The goal estimate is detached: the object choice adapts to the goal, not the goal to the object."""
+        goal = (goal_attention.detach().unsqueeze(-1) * candidates).sum(1, keepdim=True)  # [B,1,3]
         return ((centroid - goal)[..., :2].norm(dim=-1, keepdim=True) / UNIT).clamp(max=CLIP)
