@@ -48,6 +48,7 @@ from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
 from gm_rl.policy import find_module
+from gm_rl.ghost_replay import GOAL_KEYS, check_ghost_config, replay_ghosts, with_ghosts
 
 OBS_KEEP = [("obs", "rgb"), ("obs", "depth"), ("obs", "intrinsics"), ("obs", "cam2world"), ("obs", "proprio")]
 TASK_KEEP = [("task", "subtask"), ("task", "subtask_done")]
@@ -348,7 +349,7 @@ class SequenceBC:
         batch = self._prepare(batch)
         b = batch.shape[0]
         td = batch.clone(False)
-        td.set("memory", self.memory.initial_state(b, device=self.device))
+        td.set("memory", with_ghosts(self.memory.initial_state(b, device=self.device), batch))
         td.set("write_memory", torch.zeros(b, 1, dtype=torch.bool, device=self.device))  # nothing reads a write
         td = self.forward_step(td)
         zero = torch.zeros((), device=self.device)
@@ -375,7 +376,7 @@ class SequenceBC:
             zero = torch.zeros((), device=self.device)
             return zero, zero
         n = stale.shape[0]
-        stale.set("memory", self.memory.initial_state(n, device=self.device))
+        stale.set("memory", with_ghosts(self.memory.initial_state(n, device=self.device), stale))
         stale.set("write_memory", torch.zeros(n, 1, dtype=torch.bool, device=self.device))
         logit = self.forward_step(stale).get(("policy", "completion_logit"))
         return CompletionHead.loss(logit, torch.ones_like(logit), stale.get("mask"), pos_weight=1.0, parts=True)
@@ -520,7 +521,11 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
     encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
     expert = expert_for(dataset) if relabel or expert_inputs else None
-    keep = expert.in_keys if expert_inputs else ()
+    keep = tuple(expert.in_keys) if expert_inputs else ()
+    ghosts = policy.config.policy.pointer_ghosts
+    if ghosts:  # the goal pointer's ghost candidates, replayed once over the cache (gm_rl.ghost_replay)
+        check_ghost_config(policy.config)
+        keep = keep + tuple(k for k in GOAL_KEYS if k not in keep)
     indices = range(len(dataset)) if indices is None else indices
     out = []
     for i in tqdm(list(indices), desc="caching encoder outputs", disable=not progress):
@@ -529,4 +534,6 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
             relabel_actions(episode, expert)
         out.append(cache_episode(episode, encoder, text, policy.config.policy.horizon, keep=keep,
                                  cube_colours=task_cube_colours(dataset.metas[i].get("env_id"))))
+    if ghosts:
+        replay_ghosts(out, policy, progress=progress)
     return out

@@ -38,6 +38,12 @@ PROFILES: dict[str, list[str]] = {
         "policy.prior_form=primitives", "policy.prior_teacher_offsets=True",
     ],
 }
+# The `GM-PutBack-v1` policy (docs/RESULTS.md, sessions 24-25): the GM-HiddenBin-v1 policy plus the
+# ghost bank as the goal pointer's candidates for "put the <c> cube back where it was", whose goal
+# no observation token marks (session 20: the bank's earliest vanished ghost of the named colour lay
+# within 2.5 cm of it in 12 of 12 expert put-backs). 32 entries hold every coloured object a
+# 3-sub-task scene retires (a cube, its marker's pieces, a distractor and its marker).
+PROFILES["putback"] = PROFILES["hiddenbin"] + ["memory.ghost_capacity=32", "policy.pointer_ghosts=True"]
 
 # Evaluation-only settings of each profile (see the module docstring).
 INFERENCE: dict[str, list[str]] = {
@@ -45,6 +51,8 @@ INFERENCE: dict[str, list[str]] = {
     # the two cubes of the named colour; 83% -> 90% on 100 episodes, 83% -> 85% on 100 fresh). 0.8, the only value tried, was
     # set in session 21 before its validation episodes (seeds 30000+), not on the evaluation seeds.
     "hiddenbin": ["policy.pointer_filter=0.8"],
+    # the HiddenBin setting, untried on GM-PutBack-v1 before its evaluation
+    "putback": ["policy.pointer_filter=0.8"],
 }
 
 

@@ -181,20 +181,21 @@ def named_colour(instructions, colours: dict) -> tuple[torch.Tensor, torch.Tenso
     return rgb, has
 
 
-GHOST_KEYS = ("mean", "color", "count", "t_created", "valid")  # the ghost bank's keys the goal pointer reads
+GHOST_KEYS = ("mean", "color", "count", "t_created", "t_retired", "valid")  # the ghost bank's keys the goal pointer reads
 GHOST_FEATURES = 11  # width of ghost_features
 
 
 def ghost_candidates(memory: TensorDictBase, radius: float = 0.03):
     """The ghost bank's entries a goal pointer may choose (``TargetPointer(ghosts=True)``): memory
     [B] with a bank of G entries (``gm_rl.memory.ghosts``) -> mean [B,G,3] metres world, color [B,G,3],
-    count and t_created [B,G], mask [B,G] bool: valid entries whose colour no live Gaussian keeps
-    within ``radius`` (``vanished_ghosts``: the cube's original place once it moved; its marker's
-    retired pieces do not count, since the marker keeps its colour where it is)."""
+    count and t_created [B,G], mask [B,G] bool: valid entries whose colour no live Gaussian older than
+    their retirement keeps within ``radius`` (``vanished_ghosts(since_retired=True)``: the cube's
+    original place once it moved, still while the cube returns; its marker's retired pieces do not
+    count, since the marker keeps its colour where it is)."""
     from gm_rl.memory.ghosts import vanished_ghosts
 
     bank = memory.get("ghost")
-    mask = bank.get("valid").bool() & vanished_ghosts(memory, radius)
+    mask = bank.get("valid").bool() & vanished_ghosts(memory, radius, since_retired=True)
     return bank.get("mean"), bank.get("color"), bank.get("count"), bank.get("t_created"), mask
 
 
@@ -398,7 +399,7 @@ class TargetPointer(TensorDictModuleBase):
     scored by the goal query and matched to ``goal_colour``'s colour as tokens are; the object pointer never
     chooses one. The candidates are then C = N_o + G: ``target_attention`` and the filter's belief are
     [B,2,C], the offsets use the ghosts' means. Reads ``("memory","ghost",k)`` for ``GHOST_KEYS`` and
-    ``("memory","mean"|"color"|"valid")``.
+    ``("memory","mean"|"color"|"t_created"|"valid")``.
 
     Reads ``("uma","q_obs")`` [B,N_o,d], ``("objects","centroid"|"mask"|"count")`` [B,N_o,3] metres
     world / [B,N_o] / [B,N_o], ``("live","color"|"group")`` [B,M,3] / [B,M], ``("obs","proprio")`` (TCP position in ``[..., -7:-4]``), ``("task","text_embedding")``
@@ -455,7 +456,7 @@ class TargetPointer(TensorDictModuleBase):
         self.ghost_radius = float(ghost_radius)
         self.ghost_key = nn.Sequential(nn.Linear(GHOST_FEATURES, dim), nn.ReLU(), nn.Linear(dim, dim)) if ghosts else None
         if ghosts:
-            wanted = [("memory", "ghost", k) for k in GHOST_KEYS] + [("memory", "mean"), ("memory", "color"), ("memory", "valid")]
+            wanted = [("memory", "ghost", k) for k in GHOST_KEYS] + [("memory", k) for k in ("mean", "color", "t_created", "valid")]
             self.in_keys += [k for k in wanted if k not in self.in_keys]
         if self.filter:
             self.in_keys += [BELIEF, BELIEF_CENTROID, BELIEF_SUBTASK]

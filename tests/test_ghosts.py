@@ -127,6 +127,27 @@ def test_vanished_ghosts_are_those_no_live_gaussian_of_their_colour_covers():
     assert vanished_ghosts(back)[0, :2].tolist() == ([True, False] if red_first else [False, True])
 
 
+def test_since_retired_a_returning_cube_does_not_cover_its_ghost_but_an_older_marker_does():
+    s = spec()
+    # a red cube at the origin (created t=0) and a red marker at x=1 (created t=0); the write retires
+    # the cube and one of the marker's pieces at t=3
+    mem, _ = insert(empty_memory(s, 1), objects((RED, [(0, 0, 0)]), (RED, [(1, 0, 0), (1.01, 0, 0)])), t=0, subtask=0)
+    gone = mem["valid"] & ((mem["object_id"] == 0) | (mem["mean"][..., 0] > 1.005))
+    mem = keep_ghosts(mem, retire(mem, gone), t=3)
+    valid = mem["ghost", "valid"][0]
+    assert valid.sum() == 2
+    cube = int((mem["ghost", "mean"][0, :, 0].abs() < 0.5).logical_and(valid).nonzero()[0])
+    # the marker's remaining (older) Gaussian covers the marker's ghost under both rules
+    for rule in (False, True):
+        vanished = vanished_ghosts(mem, since_retired=rule)[0]
+        assert vanished[cube] and vanished.sum() == 1
+    # the cube comes back at t=6: its new Gaussians cover its ghost only under the default rule
+    back, _ = insert(mem, objects((RED, [(0.005, 0, 0)])), t=6, subtask=0)
+    assert not vanished_ghosts(back)[0, cube]
+    assert vanished_ghosts(back, since_retired=True)[0, cube]
+    assert not (vanished_ghosts(back, since_retired=True)[0] & ~valid).any()  # free entries never count
+
+
 def test_keep_ghosts_over_extra_batch_dims_and_per_batch_steps():
     s = spec()
     mem, _ = insert(empty_memory(s, (2, 3)), objects((RED, [(0, 0, 0)]), batch=(2, 3)), t=0, subtask=0)

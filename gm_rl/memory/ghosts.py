@@ -126,10 +126,23 @@ def keep_ghosts(before: TensorDictBase, after: TensorDictBase, t, min_chroma: fl
     return out
 
 
-def vanished_ghosts(memory: TensorDictBase, radius: float = 0.03, colour_tol: float = 0.2) -> torch.Tensor:
+def vanished_ghosts(memory: TensorDictBase, radius: float = 0.03, colour_tol: float = 0.2,
+                    since_retired: bool = False) -> torch.Tensor:
     """bool [*B,G]: the bank's entries with no live memory Gaussian within ``radius`` metres whose rgb is
     within ``colour_tol`` of theirs: places their colour has left (``ops.novel_live``'s test, asked of
-    the ghosts). A cube's marker keeps its colour where it is, so its retired pieces do not count;
-    a cube put back covers its ghost again."""
+    the ghosts). A cube's marker keeps its colour where it is, so its retired pieces do not count.
+
+    ``since_retired=False``: a cube put back covers its ghost again. ``since_retired=True``: only memory
+    Gaussians created no later than the entry's ``t_retired`` cover it, so a ghost stays a place to go
+    back to while its cube returns (the returning cube's new Gaussians would otherwise cover it before
+    the release, and a goal pointer would lose its target mid-placement); the marker's own Gaussians
+    are older than its retired pieces, so they still cover those."""
     bank = memory.get("ghost")
-    return novel_live(bank.get("mean"), bank.get("color"), bank.get("valid"), memory, radius, colour_tol)
+    if not since_retired:
+        return novel_live(bank.get("mean"), bank.get("color"), bank.get("valid"), memory, radius, colour_tol)
+    mem_mean, mem_color = memory.get("mean"), memory.get("color")
+    near = torch.cdist(bank.get("mean").to(mem_mean.dtype), mem_mean) < radius  # [*B,G,N]
+    alike = torch.cdist(bank.get("color").to(mem_color.dtype), mem_color) < colour_tol
+    older = memory.get("t_created").unsqueeze(-2) <= bank.get("t_retired").unsqueeze(-1)
+    covered = (near & alike & older & memory.get("valid").bool().unsqueeze(-2)).any(-1)
+    return bank.get("valid").bool() & ~covered
