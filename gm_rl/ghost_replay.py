@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from gm_rl.memory.ops import where_batch
-from gm_rl.modules.gaussian_memory import SUBTASK, GaussianMemory, ReadQueries
+from gm_rl.modules.gaussian_memory import GaussianMemory
 from gm_rl.modules.memory_commit import write_due
 from gm_rl.modules.target_head import TargetPointer, ghost_candidates, goal_slot
 from gm_rl.policy import find_module
@@ -56,12 +56,14 @@ def ghost_goal_slot(episode, ghost, num_tokens: int, radius: float = 0.1) -> tor
 
 
 @torch.no_grad()
-def replay_ghosts(episodes: list, policy, batch: int = 16, progress: bool = True) -> None:
+def replay_ghosts(episodes: list, policy, batch: int = 16, progress: bool = True) -> dict:
     """Write ``"ghost"`` [T,G] and the relabelled ``"goal_slot"`` [T] into each cached episode [T]
-    of ``episodes`` (``bc.cache_episode``'s output, in place), ``batch`` episodes replayed at once."""
+    of ``episodes`` (``bc.cache_episode``'s output, in place), ``batch`` episodes replayed at once.
+    Returns {"steps", "ghost_goals", "token_goals"}: how many steps there were and how many have
+    their goal labelled on a ghost / on a token (printed with ``progress``)."""
     cfg = policy.config
     check_ghost_config(cfg)
-    read, memory_module = find_module(policy, ReadQueries), find_module(policy, GaussianMemory)
+    memory_module = find_module(policy, GaussianMemory)
     radius = find_module(policy, TargetPointer).ghost_radius
     n_o = cfg.encoder.max_objects
     for e in episodes:
@@ -70,9 +72,8 @@ def replay_ghosts(episodes: list, policy, batch: int = 16, progress: bool = True
             raise KeyError(f"replay_ghosts: a cached episode lacks {missing} (bc.cache_episode keeps them for pointer_ghosts)")
     from gm_rl.bc import collate  # (gm_rl.bc calls this module)
 
-    own = {SUBTASK, "step_count"}
-    inputs = {k for m in (read, memory_module) for k in m.in_keys if k not in own and k[0] not in ("memory", "uma")}
-    inputs = sorted(inputs | set(GEOMETRIC_KEYS) | {("task", "subtask"), ("task", "subtask_done")}, key=str)
+    inputs = ["live", ("objects", "mask"), *GEOMETRIC_KEYS, ("task", "subtask"), ("task", "subtask_done")]
+    counts = dict(steps=0, ghost_goals=0, token_goals=0)
     chunks = range(0, len(episodes), batch)
     for start in tqdm(list(chunks), desc="replaying ghost banks", disable=not progress):
         group = episodes[start:start + batch]
@@ -83,18 +84,25 @@ def replay_ghosts(episodes: list, policy, batch: int = 16, progress: bool = True
             td = padded[:, t].clone(False)
             alive = td.get("mask").reshape(-1).bool()
             records.append(_record(memory, radius))
-            td.set("memory", memory)
-            td.set("step_count", torch.full((len(group), 1), t, dtype=torch.int64))
-            td.set(SUBTASK, td.get(("task", "subtask")))  # teacher forcing, as SequenceBC.forward_step
-            td = memory_module(read(td))
-            write = write_due(td.get("step_count").reshape(-1), td.get(("task", "subtask_done")).reshape(-1).bool(),
-                              cfg.policy.write_every) & alive & bool(cfg.policy.memory)
-            memory = where_batch(write, td.get(("next", "memory")), memory)
+            step = torch.full((len(group),), t, dtype=torch.int64)
+            write = write_due(step, td.get(("task", "subtask_done")).reshape(-1).bool(), cfg.policy.write_every)
+            write = write & alive & bool(cfg.policy.memory)
+            # teacher-forced tau, as SequenceBC.forward_step; the read is skipped (the geometric write ignores it)
+            written, _ = memory_module.geometric_write(td, memory, step, td.get(("task", "subtask")).reshape(-1).long(), write)
+            memory = where_batch(write, written, memory)
         bank = torch.stack(records, 1)  # [b, T, G]
         for i, e in enumerate(group):
             ghost = bank[i, :e.shape[0]]
             e.set("ghost", ghost)
             e.set("goal_slot", ghost_goal_slot(e, ghost, n_o))
+            label = e.get("goal_slot")
+            counts["steps"] += e.shape[0]
+            counts["ghost_goals"] += int((label >= n_o).sum())
+            counts["token_goals"] += int(((label >= 0) & (label < n_o)).sum())
+    if progress:
+        print(f"ghost banks: {counts['ghost_goals']} of {counts['steps']} steps have their goal on a ghost, "
+              f"{counts['token_goals']} on a token")
+    return counts
 
 
 def _record(memory, radius: float):

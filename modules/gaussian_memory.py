@@ -210,6 +210,28 @@ class GaussianMemory(TensorDictModuleBase):
                     f"feature_dim={mem.feature_dim}), got {list(got)}: was the env built with another memory config?"
                 )
 
+    def geometric_write(self, tensordict: TensorDictBase, memory: TensorDictBase, t: torch.Tensor,
+                        subtask: torch.Tensor, write: torch.Tensor):
+        """The write of ``MemoryConfig.write_rule="geometric"`` alone (it reads no UMA output): the slots
+        the views contradict fade, the live Gaussians the memory lacks are inserted, and what left joins
+        the ghost bank. tensordict [B] with ``live``, ``("objects","mask")`` and ``("obs","depth"|"rgb"|
+        "intrinsics"|"cam2world")``; memory [B]; t, subtask, write [B] -> (new memory [B], the writer's stats).
+        ``gm_rl.ghost_replay`` calls it to replay demonstrations without the read."""
+        mem = self.cfg.memory
+        contradicted = contradicted_slots(
+            memory.get("mean"), memory.get("color"), memory.get("valid"),
+            *(tensordict.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")),
+            margin=mem.carve_margin, colour_tol=mem.novelty_colour,
+        )
+        new_memory, stats = self.writer.geometric_write(memory, tensordict.get("live"), tensordict.get(("objects", "mask")),
+                                                        t, subtask, write, contradicted)
+        return self._keep_ghosts(memory, new_memory, t), stats
+
+    def _keep_ghosts(self, memory: TensorDictBase, new_memory: TensorDictBase, t: torch.Tensor) -> TensorDictBase:
+        """What this write removed joins the ghost bank (``gm_rl.memory.ghosts``), where the memory has one."""
+        mem = self.cfg.memory
+        return keep_ghosts(memory, new_memory, t, mem.ghost_min_chroma) if mem.ghost_capacity else new_memory
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         live = tensordict.get("live")
         memory = tensordict.get("memory")
@@ -253,25 +275,21 @@ class GaussianMemory(TensorDictModuleBase):
             stats = dict(eta=torch.zeros_like(memory.get("existence")), p_new=torch.zeros_like(obs_mask, dtype=centroid.dtype),
                          displacement=torch.zeros_like(memory.get("mean")), inserted=zero, pruned=zero)
         else:
-            time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
-            visible = None
             mem = self.cfg.memory
             if mem.write_rule == "geometric":
-                visible = contradicted_slots(
-                    memory.get("mean"), memory.get("color"), memory.get("valid"),
-                    *(tensordict.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")),
-                    margin=mem.carve_margin, colour_tol=mem.novelty_colour,
+                new_memory, stats = self.geometric_write(tensordict, memory, t, subtask, write)
+            else:
+                time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
+                visible = None
+                if mem.visibility_aware:
+                    visible = visible_slots(
+                        memory.get("mean"), memory.get("valid"),
+                        *(tensordict.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")), margin=mem.visibility_margin,
+                    )
+                new_memory, stats = self.writer(
+                    memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
                 )
-            elif mem.visibility_aware:
-                visible = visible_slots(
-                    memory.get("mean"), memory.get("valid"),
-                    *(tensordict.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")), margin=mem.visibility_margin,
-                )
-            new_memory, stats = self.writer(
-                memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
-            )
-            if mem.ghost_capacity:  # what this write removed joins the ghost bank (gm_rl.memory.ghosts)
-                new_memory = keep_ghosts(memory, new_memory, t, mem.ghost_min_chroma)
+                new_memory = self._keep_ghosts(memory, new_memory, t)
         tensordict.set(("uma", "z_mem"), out["z_mem"])
         tensordict.set(("uma", "q_obs"), out["q_obs"])  # the observation tokens after UMA (TargetPointer)
         tensordict.set(("uma", "match"), out["match"])

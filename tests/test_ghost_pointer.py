@@ -138,6 +138,15 @@ def test_a_real_put_back_caches_ghost_goals_where_the_cube_was_and_trains_on_the
     mean = episode["ghost", "mean"][steps, episode["goal_slot"][steps] - n_o]
     err = (mean - episode["privileged", "goal_pos"][steps].to(mean.dtype))[:, :2].norm(dim=-1)
     assert err.max() < 0.025, err
+    # the replay's bank is the one sequence-mode training threads through the whole memory module
+    from gm_rl.bc import collate
+    from gm_rl.modules.target_head import ghost_candidates
+
+    read = SequenceBC(policy, None, memory_only=True).replay(collate([episode]))
+    for t in (0, len(read) // 2, len(read) - 1):
+        memory = read[t]["memory"]
+        torch.testing.assert_close(memory["ghost", "mean"][0], episode["ghost", "mean"][t])
+        assert torch.equal(ghost_candidates(memory)[-1][0], episode["ghost", "valid"][t])
     trainer = SequenceBC(policy, torch.optim.Adam(policy.parameters(), lr=1e-3))
     batch = sample_steps([episode], [0], 8, torch.Generator().manual_seed(0))
     assert torch.isfinite(torch.tensor(trainer.single_step(batch)["target"]))
