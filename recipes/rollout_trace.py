@@ -44,15 +44,19 @@ def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int) -> torch.Tenso
     return out
 
 
+GHOST = -3  # the "body" of a ghost bank entry among the candidates (TargetPointer(ghosts=True))
+
+
 def pointed_bodies(attention: torch.Tensor, bodies: torch.Tensor) -> torch.Tensor:
-    """Which body each pointer chose: attention [B,P,N_o] over object tokens, bodies [B,N_o] their
-    ``token_bodies`` -> [B,P] int64 (-2 where the chosen token holds none)."""
+    """Which body each pointer chose: attention [B,P,C] over candidates, bodies [B,C] their
+    ``token_bodies`` (then ``GHOST`` for any ghost entries) -> [B,P] int64 (-2 where the chosen token
+    holds none)."""
     return bodies.gather(1, attention.argmax(-1))
 
 
 def body_label(body_id: int, names: list) -> str:
     """A body id of ``pointed_bodies`` as a name: an object's, "robot", "background" or "none"."""
-    return {-2: "none", -1: "robot", 0: "background"}.get(body_id) or names[body_id - 1]
+    return {GHOST: "ghost", -2: "none", -1: "robot", 0: "background"}.get(body_id) or names[body_id - 1]
 
 
 def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
@@ -86,10 +90,13 @@ def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:
         )
         if pred is not None and ("live", "label", "body_id") in td.keys(True):
             attention = td.get(("policy", "target_attention"))
-            bodies = token_bodies(td.get(("live", "group")), td.get(("live", "label", "body_id")), attention.shape[-1])
-            chosen = pointed_bodies(attention, bodies)[0].tolist()
+            mask = td.get(("objects", "mask"))
+            n_o = mask.shape[-1]
+            bodies = token_bodies(td.get(("live", "group")), td.get(("live", "label", "body_id")), n_o)
+            ghosts = torch.full((bodies.shape[0], attention.shape[-1] - n_o), GHOST, dtype=bodies.dtype)
+            chosen = pointed_bodies(attention, torch.cat([bodies, ghosts], 1))[0].tolist()
             named = int(target_body(td.get(("privileged", "object_pose")), td.get(("privileged", "target_pose"))).reshape(-1)[0])
-            tokens = bodies[0][td.get(("objects", "mask"))[0].bool()].tolist()
+            tokens = bodies[0][mask[0].bool()].tolist()
             row.update(pointed=[body_label(i, names) for i in chosen], named=body_label(named, names),
                        tokens=[body_label(i, names) for i in tokens])
         rows.append(row)

@@ -208,3 +208,19 @@ def test_layout_num_subtasks_option_and_seeding(cached_env):
     assert not torch.allclose(other["privileged", "original_pos"], td["privileged", "original_pos"])
     # back to the constructor's default
     assert _reset(env, 8)["task", "num_subtasks"].item() == 2
+
+
+def test_funnel_carry_is_continuous_where_the_waypoint_carry_switches():
+    """Revision 2's carry (``carry_funnel``) moves the TCP as a continuous function of the held cube's
+    offset; revision 1's (``carry_place``) switches from an xy correction at constant height to a rise
+    at 3 cm, where a policy's ~1 cm goal error averaged the two labels into a stall (session 25)."""
+    from gm_rl.envs.experts.put_back import PutBackExpert, carry_funnel, carry_place
+
+    assert PutBackExpert().revision == 2 and PutBackExpert(funnel=False).revision == 1
+    tcp = torch.tensor([0.0, 0.0, 0.06, 0.0, 1.0, 0.0, 0.0]).repeat(2, 1)
+    obj = torch.tensor([0.0, 0.0, 0.02, 1.0, 0.0, 0.0, 0.0]).repeat(2, 1)
+    goal = torch.tensor([[0.0295, 0.0, 0.02], [0.0305, 0.0, 0.02]])  # either side of carry_place's 3 cm
+    jump = lambda a: (a[0, :3] - a[1, :3]).norm()  # noqa: E731
+    assert jump(carry_place(tcp, obj, goal)) > 0.2
+    assert jump(carry_funnel(tcp, obj, goal)) < 0.05
+    assert (carry_funnel(tcp, obj, goal)[:, 6] < 0).all()  # 3 cm off: still held

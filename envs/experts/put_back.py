@@ -16,6 +16,15 @@ tolerance needs (candidates for ``primitives``):
   the controller's tracking drift during the descent (about 1 cm near the robot base) flips it
   between "rise" and "descend" forever. ``carry_place`` rises only when more than 3 cm off, corrects
   xy at constant height between 1 and 3 cm, and descends (at most 3 cm per step) within 1 cm.
+
+Revision 2 (``funnel=True``, the default): the approach and the carry follow the continuous descent
+funnels of ``primitives.pick_place(funnel=True)`` (``carry_funnel`` below keeps ``carry_place``'s
+held yaw), as ``GM-HiddenBin-v1``'s expert has since its session 6. Why: the policy's action prior
+mixes exactly those funnels (``gm_rl.modules.action_prior.primitive_actions``), and trained on the
+waypoint labels it stalled where they switch: traced closed loop (docs/RESULTS.md, session 25) it hovered
+over the cube it had to grasp, and over the marker while ``carry_place`` asked for an xy correction
+at constant height, and timed out in the first sub-task in 18 of 30 episodes. ``funnel=False`` keeps
+revision 1's waypoints.
 """
 from __future__ import annotations
 
@@ -23,7 +32,8 @@ import torch
 from tensordict import TensorDictBase
 
 from gm_rl.envs.experts.base import ScriptedExpert, register_expert
-from gm_rl.envs.experts.primitives import CLOSED, HOVER, OPEN, action, move_to, orient_down, pick_place, yaw_of
+from gm_rl.envs.experts.primitives import (CARRY_CLIMB, CARRY_GAIN, CLOSED, HOVER, OPEN, action, funnel_target, move_to,
+                                           orient_down, pick_place, yaw_of)
 
 
 def carry_place(
@@ -61,6 +71,18 @@ def carry_place(
     return action(dpos, rot, torch.where(at_goal, OPEN, CLOSED))
 
 
+def carry_funnel(tcp_pose: torch.Tensor, obj_pose: torch.Tensor, goal_pos: torch.Tensor, *,
+                 place_tolerance: float = 0.012) -> torch.Tensor:
+    """One carry step for a grasped object ([B,7] poses, goal [B,3]) along ``pick_place(funnel=True)``'s
+    carry funnel (the TCP moves as the object should head onto the goal from above), the yaw held as
+    in ``carry_place``; release within ``place_tolerance`` metres (3D) of the goal."""
+    tcp, obj = tcp_pose[..., :3], obj_pose[..., :3]
+    target = tcp + funnel_target(obj, goal_pos, gain=CARRY_GAIN, climb=CARRY_CLIMB) - obj
+    rot = orient_down(tcp_pose[..., 3:], yaw_of(tcp_pose[..., 3:]))
+    at_goal = (obj - goal_pos).norm(dim=-1) < place_tolerance
+    return action(move_to(tcp, target), rot, torch.where(at_goal, OPEN, CLOSED))
+
+
 @register_expert("GM-PutBack-v1")
 class PutBackExpert(ScriptedExpert):
     """Pick the target cube and place it at the goal (marker or original position)."""
@@ -72,8 +94,12 @@ class PutBackExpert(ScriptedExpert):
         ("privileged", "is_grasped"),
     ]
 
-    def __init__(self, goal_offset: torch.Tensor | None = None):
+    revision = 2  # 2: descent funnels (funnel=True); 1: waypoints
+
+    def __init__(self, goal_offset: torch.Tensor | None = None, funnel: bool = True):
         super().__init__()
+        self.funnel = funnel
+        self.revision = 2 if funnel else 1
         # for tests: a fixed offset [3] added to put-back goals (a deliberately wrong placement);
         # it reads ("privileged","subtask_kind") (2 = put back)
         self.goal_offset = goal_offset
@@ -86,6 +112,6 @@ class PutBackExpert(ScriptedExpert):
         if self.goal_offset is not None:
             put_back = td.get(("privileged", "subtask_kind")).reshape(-1, 1) == 2
             goal = goal + put_back * self.goal_offset.to(goal)
-        base = pick_place(tcp, obj, goal, grasped)
-        carry = carry_place(tcp, obj, goal)
+        base = pick_place(tcp, obj, goal, grasped, funnel=self.funnel)
+        carry = carry_funnel(tcp, obj, goal) if self.funnel else carry_place(tcp, obj, goal)
         return torch.where(grasped.unsqueeze(-1), carry, base)
