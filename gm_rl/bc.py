@@ -30,6 +30,7 @@ import torch.distributed as dist
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
+from gm_rl.ghost_replay import GOAL_KEYS, check_ghost_config, replay_ghosts, with_ghosts
 from gm_rl.losses import (existence_loss, insertion_labels, insertion_loss, moved_bodies, proposal_loss, seen_bodies,
                           static_bodies, temporal_loss, update_loss)
 from gm_rl.memory.ops import where_batch
@@ -48,7 +49,6 @@ from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.visual_tokenizer import VisualTokenizer
 from gm_rl.policy import find_module
-from gm_rl.ghost_replay import GOAL_KEYS, check_ghost_config, replay_ghosts, with_ghosts
 
 OBS_KEEP = [("obs", "rgb"), ("obs", "depth"), ("obs", "intrinsics"), ("obs", "cam2world"), ("obs", "proprio")]
 TASK_KEEP = [("task", "subtask"), ("task", "subtask_done")]

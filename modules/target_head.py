@@ -391,7 +391,8 @@ class TargetPointer(TensorDictModuleBase):
 
     ``ghosts=True`` (``PolicyConfig.pointer_ghosts``, needs ``MemoryConfig.ghost_capacity`` = G > 0): the
     goal may also point at the memory's ghost bank (``gm_rl.memory.ghosts``), the entries whose colour no
-    live Gaussian keeps near them (``ghost_candidates``). Why: "put the red cube back where it was" names a
+    live Gaussian older than their retirement keeps near them (``ghost_candidates``; trained from
+    ``gm_rl.ghost_replay``'s labels). Why: "put the red cube back where it was" names a
     place nothing in the scene marks, so no observation token stands for it; the geometric write retired
     the cube's first copy there, and replayed through expert demonstrations the earliest vanished ghost
     of the named colour lay within 2.5 cm (xy) of the original centre in 12 of 12 put-backs (docs/RESULTS.md,
