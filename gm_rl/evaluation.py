@@ -174,6 +174,7 @@ def _evaluate_here(policy, env_factory, episodes: int, *, frames_per_batch: int,
                     records.append(_record(step, length))
                     length = 0
                     bar.update(1)
+                    _show_success(bar, records)
                     if len(records) >= episodes:
                         break
             if len(records) >= episodes:
@@ -272,6 +273,12 @@ class _Crash(Exception):
         self.dead = dead
 
 
+def _show_success(bar, records: list) -> None:
+    """The running success count on the progress bar, so a long evaluation's log says how it is going
+    (and what was reached if it is cut)."""
+    bar.set_postfix(success=f"{sum(bool(r['success']) for r in records)}/{len(records)}")
+
+
 def _run_collector(policy, factories: list, need: int, generation: int, first_stream: int, accepted: list, bar,
                    frames_per_batch: int) -> None:
     """Collect with one env per factory until row ``r`` of the batches (worker ``r``, stream
@@ -305,6 +312,7 @@ def _run_collector(policy, factories: list, need: int, generation: int, first_st
                                           stream_episode=st["count"])
                             accepted.append(((generation, st["count"] * rows + r), record, st["trace"]))
                             bar.update(1)
+                            _show_success(bar, [item[1] for item in accepted])
                         st.update(length=0, trace=[], count=st["count"] + 1)
             if all(s["count"] >= q for s, q in zip(state, quota)):
                 return
