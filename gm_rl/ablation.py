@@ -33,6 +33,10 @@ VARIANTS: dict[str, list[str]] = {
                        "--set", "memory.visibility_aware=False"],
     "full": [],
     "decoupled": ["--set", "uma.readout=decoupled"],
+    # the same as ``full`` on the default config (so they share its run there); the contrasts of the
+    # ``chain`` budget, whose ``full`` is a measured profile with the decoupled readout and the geometric write
+    "unified": ["--set", "uma.readout=unified"],
+    "learned_write": ["--set", "memory.write_rule=learned"],
     "two_view": ["--cameras", "two_view"],
     **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
 }
@@ -51,7 +55,10 @@ LAYOUT: list[tuple[str | None, list[tuple[str, str]]]] = [
         ("full", "+ visibility-aware existence (full, default)"),
     ]),
     ("Unified vs decoupled read/write", [("decoupled", "decoupled (separate match + readout)"),
-                                         ("full", "UMA (unified read/write, full)")]),
+                                         ("unified", "UMA (unified read/write)"),
+                                         ("full", "full (the budget's reference)")]),
+    ("Learned vs geometric write", [("learned_write", "the paper's learned write stream"),
+                                    ("full", "full (the budget's reference)")]),
     ("View count", [("two_view", "2 views"), ("full", "3 views (full, default)")]),
     ("Memory capacity", [(f"capacity_{n}", f"{n} Gaussians" + (" (default)" if n == DEFAULT_CAPACITY else ""))
                          for n in CAPACITIES]),
@@ -127,9 +134,10 @@ def cell_results(cell: dict, run_dir) -> list[dict]:
     rows = []
     for h, key in zip(cell["horizons"], cell["keys"]):
         if key in results and "success_rate" in results[key]:
+            episodes = results[key].get("episodes", [])  # bc_curriculum: the list; recipes/chain.py: a count
             rows.append(dict(variant=cell["variant"], task=cell["task"], horizon=int(h), seed=int(cell["seed"]),
                              success=float(results[key]["success_rate"]),
-                             episodes=len(results[key].get("episodes", []))))
+                             episodes=episodes if isinstance(episodes, int) else len(episodes)))
     return rows
 
 

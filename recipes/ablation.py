@@ -4,6 +4,16 @@
         --tasks GM-HiddenBin-v1 --horizons 2 --seeds 0 --no-collect --demos 16 --demo-subtasks 2,3
     bash scripts/gm python recipes/ablation.py --budget cpu --write-results      # the whole grid (days on 2 cores)
     bash scripts/gm python recipes/ablation.py --budget cpu --dry-run            # the cells and their state
+    bash scripts/gm python recipes/ablation.py --budget chain --variants full,unified --tasks GM-PutBack-v1 \
+        --horizons 2,3 --seeds 0 --demo-dir data/demos_funnel                    # issue 5's chain per cell
+
+Budget ``chain``: a cell is one ``recipes/chain.py`` run instead, the chain that met issue 5's
+targets, with the task's measured profile (``CHAIN_TASKS``; HiddenBin and PutBack only) and the
+variant's ``--set`` overrides after it. Its ``full`` is that profile, which already holds the
+decoupled readout and the geometric write: ``decoupled`` shares its run, and the paper's UMA
+(``unified``) and learned write (``learned_write``; refused with PutBack's ghost bank) are rows of
+their own. Variants that change only the learned write's gate are refused under the geometric write
+(they would train the same policy again). Extra arguments go to chain.py then.
 
 One *cell* = one ``recipes/bc_curriculum.py`` run (called in-process through its ``main(argv)``):
 a variant's arguments (``gm_rl.ablation.VARIANTS``: mostly ``--set`` config overrides) x a task x a
@@ -79,8 +89,24 @@ BUDGETS: dict[str, list[str]] = {
     # evaluation (10 episodes at each of 2, 5 and 10 sub-tasks, up to 40 steps per sub-task)
     "cpu": ["--demos", "50", "--demo-subtasks", "2,3,3,4,5", "--pretrain-iterations", "1000", "--iterations", "40",
             "--eval-episodes", "10"],
+    # issue 5's measured budget: each cell is a recipes/chain.py run (CHAIN_TASKS: the task's profile and
+    # chain), 50 episodes per horizon with the profile's inference settings; about 1 h per cell on 2 cores
+    "chain": ["--eval-episodes", "50", "--no-eval-memory-off"],
 }
-CELL_FLAGS = ("--run-name", "--env-ids", "--seed", "--eval-subtasks", "--out")  # set per cell by this recipe
+# The budgets whose cells are recipes/chain.py runs, and its arguments per task: docs/RESULTS.md's
+# measured chains (HiddenBin: chain.py's defaults; PutBack: the session-28 command). Extra arguments
+# given to this recipe go to chain.py then.
+CHAIN_BUDGETS = ("chain",)
+CHAIN_TASKS: dict[str, list[str]] = {
+    "GM-HiddenBin-v1": ["--profile", "hiddenbin"],
+    "GM-PutBack-v1": ["--profile", "putback", "--demos", "240", "--demo-subtasks", "2,3,3", "--dagger-rounds", "1",
+                      "--cue-iterations", "0", "--steps-per-subtask", "60"],
+}
+# The learned write's fields: a variant changing them trains nothing different under the geometric write
+LEARNED_WRITE_FIELDS = ("memory.eta_mode", "memory.fixed_eta", "memory.soft_existence", "memory.visibility_aware",
+                        "memory.displacement")
+CELL_FLAGS = ("--run-name", "--env-ids", "--env-id", "--seed", "--eval-subtasks", "--out", "--chain-dir",
+              "--profile")  # set per cell by this recipe
 
 
 def parse_args(argv=None) -> Args:
@@ -101,7 +127,8 @@ def parse_args(argv=None) -> Args:
     known, extra = p.parse_known_args(argv)
     for flag in CELL_FLAGS:
         if any(a == flag or a.startswith(flag + "=") for a in extra):
-            p.error(f"{flag} is set per cell by this recipe; use --tasks / --seeds / --horizons / --out")
+            p.error(f"{flag} is set per cell by this recipe; use --tasks / --seeds / --horizons / --out"
+                    " (a chain cell's --profile is its task's, CHAIN_TASKS)")
     if known.eval_episodes is not None and known.eval_episodes < 1:
         p.error("--eval-episodes must be >= 1 (a cell is finished when it has a success rate per horizon)")
     return Args(**vars(known), bc_args=extra)
@@ -118,19 +145,74 @@ def load_bc():
     return module
 
 
+def load_chain():
+    """recipes/chain.py as a module (once per process)."""
+    if "chain" not in sys.modules:
+        sys.path.insert(0, str(Path(__file__).parent))  # chain.py imports its sibling recipes
+    import chain
+
+    return chain
+
+
 def bc_train_cell(argv: list[str]):
-    """The default cell runner: one bc_curriculum run, in this process."""
+    """The cell runner of the bc_curriculum budgets: one bc_curriculum run, in this process."""
     return load_bc().main(argv)
+
+
+def chain_train_cell(argv: list[str]):
+    """The cell runner of ``CHAIN_BUDGETS``: one recipes/chain.py run, in this process."""
+    return load_chain().main(argv)
 
 
 # ---- the grid -----------------------------------------------------------------------------
 def cell_argv(args: Args, variant: str, task: str, seed: int, run_name: str, horizons) -> list[str]:
-    """bc_curriculum arguments of a cell: budget, pass-through, variant, then the cell's own flags."""
-    argv = [*BUDGETS[args.budget], *args.bc_args, *ab.VARIANTS[variant], "--demo-dir", args.demo_dir]
+    """A cell's arguments: budget, pass-through, variant, then the cell's own flags (for bc_curriculum,
+    or for recipes/chain.py under ``CHAIN_BUDGETS``, which starts with the task's ``CHAIN_TASKS``)."""
+    chain = args.budget in CHAIN_BUDGETS
+    if chain:
+        if task not in CHAIN_TASKS:
+            raise SystemExit(f"ablation: --budget {args.budget} has no measured chain for {task}; "
+                             f"expected tasks among {sorted(CHAIN_TASKS)} (recipes/ablation.py CHAIN_TASKS)")
+        flags = [a for a in ab.VARIANTS[variant][::2] if a != "--set"]
+        if flags:
+            raise SystemExit(f"ablation: variant {variant!r} needs bc_curriculum's {flags}, which recipes/chain.py "
+                             f"does not take; --budget {args.budget} runs only --set variants")
+    root = Path(args.out) / args.budget
+    argv = [*(CHAIN_TASKS[task] if chain else []), *BUDGETS[args.budget], *args.bc_args, *ab.VARIANTS[variant],
+            "--demo-dir", args.demo_dir]
     if args.eval_episodes is not None:
         argv += ["--eval-episodes", str(args.eval_episodes)]
-    return argv + ["--run-name", run_name, "--env-ids", task, "--seed", str(seed),
-                   "--eval-subtasks", ",".join(str(h) for h in horizons), "--out", str(Path(args.out) / args.budget)]
+    argv += ["--run-name", run_name, "--env-id" if chain else "--env-ids", task, "--seed", str(seed),
+             "--eval-subtasks", ",".join(str(h) for h in horizons)]
+    # a chain cell's folder is chain.py's record (chain.json, eval.json); its training runs go below it
+    return argv + (["--chain-dir", str(root), "--out", str(root / "runs")] if chain else ["--out", str(root)])
+
+
+def resolve_cell(argv: list[str], chain: bool, bc):
+    """(parsed arguments, resolved Config) of a cell, checked: every override names a field, every
+    switch has an allowed value; for a chain cell also: the policy builds, a ghost-bank profile keeps
+    the geometric write, and no variant changes a learned write's gate the geometric write does not
+    use. Raises KeyError / ValueError."""
+    from gm_rl import config as config_module
+    from gm_rl.ghost_replay import check_ghost_config
+    from gm_rl.policy import make_policy
+
+    if not chain:
+        parsed = bc.parse_args(argv)
+        cfg = bc.recipe_config(parsed)
+        config_module.check_variants(cfg)
+        return parsed, cfg
+    parsed = load_chain().parse_args(argv)
+    cfg = bc.recipe_config(bc.parse_args(["--profile", parsed.profile, *[x for o in parsed.overrides for x in ("--set", o)]]))
+    make_policy(cfg)  # the profile's heads against the variant (e.g. the pointer prior has no 2D-token form); 1 s
+    if cfg.policy.pointer_ghosts:
+        check_ghost_config(cfg)
+    if cfg.memory.write_rule == "geometric":
+        moot = [o for o in parsed.overrides if o.split("=")[0] in LEARNED_WRITE_FIELDS]
+        if moot:
+            raise ValueError(f"{moot} set the learned write, which profile {parsed.profile!r}'s geometric write does not "
+                             "use; add --set memory.write_rule=learned to the variant (not with the ghost bank: PutBack)")
+    return parsed, cfg
 
 
 def _training_args(argv: list[str]) -> list[str]:
@@ -148,15 +230,14 @@ def _training_args(argv: list[str]) -> list[str]:
 
 
 def plan(args: Args, bc=None) -> list[dict]:
-    """The grid's cells with their run folder and bc_curriculum arguments, checked before anything
-    runs: every variant's overrides resolve (``recipe_config``), datasets exist under --no-collect,
-    and no existing cell was run with other arguments. Raises SystemExit naming what is wrong."""
+    """The grid's cells with their run folder and arguments (bc_curriculum's, or chain.py's under
+    ``CHAIN_BUDGETS``), checked before anything runs: every variant's overrides resolve on every task
+    (``resolve_cell``), datasets exist under --no-collect, and no existing cell was run with other
+    arguments. Raises SystemExit naming what is wrong."""
     bc = bc or load_bc()
-    from gm_rl import config as config_module
     from gm_rl.config import as_dict
 
-    check_choices = getattr(config_module, "check_variants", None)  # the switches' allowed values
-
+    chain = args.budget in CHAIN_BUDGETS
     variants = ab.select_variants(args.variants)
     tasks, seeds = ab.parse_list(args.tasks), ab.parse_list(args.seeds, int)
     horizons = ab.parse_list(args.horizons, int)
@@ -165,33 +246,30 @@ def plan(args: Args, bc=None) -> list[dict]:
     grid = ab.cells(variants, tasks, horizons, seeds)
 
     errors, shared, canonical = [], {}, {}
-    for v in variants:  # 1. every override resolves; identical variants share a run
+    for v, task in ((v, t) for v in variants for t in tasks):  # 1. every override resolves; identical variants share a run
         try:
-            parsed = bc.parse_args(cell_argv(args, v, tasks[0], seeds[0], "probe", horizons))
-            cfg = bc.recipe_config(parsed)
-            if check_choices is not None:
-                check_choices(cfg)
+            parsed, cfg = resolve_cell(cell_argv(args, v, task, seeds[0], "probe", horizons), chain, bc)
         except KeyError as err:
             errors.append(f"variant {v!r} ({' '.join(ab.VARIANTS[v]) or 'no overrides'}): {err.args[0] if err.args else err}"
                           " (the field does not exist in gm_rl/config.py yet)")
             continue
         except (ValueError, SystemExit) as err:
-            errors.append(f"variant {v!r} ({' '.join(ab.VARIANTS[v])}): bad bc_curriculum arguments or value: {err}")
+            errors.append(f"variant {v!r} ({' '.join(ab.VARIANTS[v])}) on {task}: bad arguments or value: {err}")
             continue
         key = {k: val for k, val in asdict(parsed).items() if k not in ("run_name", "overrides")}
         fingerprint = json.dumps([key, as_dict(cfg)], sort_keys=True, default=str)
-        shared[v] = canonical.setdefault(fingerprint, v)
+        shared[v, task] = canonical.setdefault(fingerprint, v)
     if errors:
         raise SystemExit("ablation: stopped before any training; these variants do not resolve:\n  "
                          + "\n  ".join(errors))
 
     for c in grid:  # 2. run folders and arguments
-        c["run_variant"] = shared[c["variant"]]
+        c["run_variant"] = shared[c["variant"], c["task"]]
         c["run_name"] = ab.cell_run_name(c["run_variant"], c["task"], c["seed"])
         c["run_dir"] = str(Path(args.out) / args.budget / c["run_name"])
         c["argv"] = cell_argv(args, c["run_variant"], c["task"], c["seed"], c["run_name"], c["horizons"])
-        parsed = bc.parse_args(c["argv"])
-        if not parsed.collect:  # 3. datasets
+        parsed = None if chain else bc.parse_args(c["argv"])  # 3. datasets (a chain collects its own)
+        if parsed is not None and not parsed.collect:
             root = bc.dataset_root(parsed, c["task"])
             if not (root / "dataset.json").exists():
                 errors.append(f"variant {c['variant']!r}, {c['task']}: --no-collect but no dataset at {root}")
@@ -209,7 +287,6 @@ def plan(args: Args, bc=None) -> list[dict]:
 def budget_line(args: Args, grid: list[dict], bc=None) -> str:
     """What the table's numbers were trained and evaluated with (from the resolved arguments)."""
     bc = bc or load_bc()
-    a = bc.parse_args(grid[0]["argv"])
     done = sum(ab.cell_done(c["run_dir"], c["keys"]) for c in grid)
     runs = {c["run_dir"] for c in grid}
     wall = 0.0
@@ -219,16 +296,36 @@ def budget_line(args: Args, grid: list[dict], bc=None) -> str:
             wall += sum(s.get("wall_s") or 0.0 for s in json.loads(info.read_text()).get("sessions", []))
     warning = " — **a smoke budget: these numbers mean nothing, it only exercises the pipeline**" \
         if args.budget == "smoke" else ""
-    extra = f"; extra bc_curriculum arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
     seeds = sorted({c["seed"] for c in grid})
+    tail = (f"mean ± std (population) over training seeds {seeds}; success in %; Δ = mean difference to `no_memory` "
+            f"in points. Cells finished: {done}/{len(grid)} ({len(runs)} runs, {wall / 60:.1f} min of cell wall time).")
+    if args.budget in CHAIN_BUDGETS:
+        return chain_budget_line(args, grid) + " " + tail
+    a = bc.parse_args(grid[0]["argv"])
+    extra = f"; extra bc_curriculum arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
     return (f"Budget `{args.budget}`{warning}: preset `{a.preset}`, {a.image_size}x{a.image_size} images, "
             f"{a.demos} demonstrations per task (sub-tasks {a.demo_subtasks}), {a.pretrain_iterations} single-step "
             f"iterations (batch {a.pretrain_batch}) then {a.iterations} sequence iterations (batch {a.batch_episodes} "
             f"episodes, curriculum `{a.curriculum}`); one model per variant x task x seed, evaluated at every horizon "
             f"k on {a.eval_episodes} episode(s) per task and k (seeds {a.eval_seed}+, at most {a.steps_per_subtask} "
-            f"steps per sub-task); mean ± std (population) over training seeds {seeds}; success in %; "
-            f"Δ = mean difference to `no_memory` in points{extra}. Cells finished: {done}/{len(grid)} "
-            f"({len(runs)} runs, {wall / 60:.1f} min of cell wall time).")
+            f"steps per sub-task){extra}; " + tail)
+
+
+def chain_budget_line(args: Args, grid: list[dict]) -> str:
+    """The chain budget's description, one clause per task (its profile and chain differ)."""
+    chain, parts = load_chain(), []
+    for task in dict.fromkeys(c["task"] for c in grid):
+        a = chain.parse_args(next(c["argv"] for c in grid if c["task"] == task))
+        parts.append(f"`{task}`: profile `{a.profile}`, {a.demos} demonstrations (sub-tasks {a.demo_subtasks}), "
+                     f"{a.bc_iterations} single steps, {a.dagger_rounds} DAgger round(s) of {a.dagger_episodes} rollouts "
+                     f"and {a.dagger_iterations} steps, {a.cue_iterations} memory-cue passes, {a.colour_iterations} "
+                     f"colour-match steps; {a.eval_episodes} evaluation episodes per k (seeds 10000+, at most "
+                     f"{a.steps_per_subtask} steps per sub-task) with the profile's inference settings")
+    extra = f"; extra chain.py arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
+    return (f"Budget `{args.budget}`: each cell is one `recipes/chain.py` run, issue 5's measured chain. "
+            + "; ".join(parts) + f"{extra}. `full` is the task's profile itself (`gm_rl/profiles.py`: the decoupled "
+            "readout and the geometric write), so `decoupled` shares its run, and `unified` / `learned_write` are the "
+            "paper's choices put back one at a time. One model per variant x task x seed, evaluated at every horizon k;")
 
 
 def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None = None, bc=None) -> str:
@@ -275,7 +372,7 @@ def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None 
                 "resumes" if (Path(c["run_dir"]) / "checkpoint.pt").exists() else "todo"
             also = [g["variant"] for g in grid if g["run_dir"] == c["run_dir"] and g["variant"] != c["run_variant"]]
             print(f"{state:8s} {c['run_dir']}" + (f" (also {', '.join(also)})" if also else ""))
-            print(f"         bc_curriculum.py {shlex.join(c['argv'])}")
+            print(f"         {'chain' if args.budget in CHAIN_BUDGETS else 'bc_curriculum'}.py {shlex.join(c['argv'])}")
         return [], []
     failed = []
     bar = tqdm(units, desc="ablation", unit="cell", disable=not progress)
@@ -313,9 +410,11 @@ def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None 
     return ab.summarise([r for c in grid for r in ab.cell_results(c, c["run_dir"])]), failed
 
 
-def main(argv=None, train_cell=bc_train_cell):
+def main(argv=None, train_cell=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
+    if train_cell is None:
+        train_cell = chain_train_cell if args.budget in CHAIN_BUDGETS else bc_train_cell
     command = "bash scripts/gm python recipes/ablation.py " + shlex.join(argv)
     rows, failed = run_grid(args, train_cell, command=command)
     if failed:

@@ -22,7 +22,9 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     apply to these only.
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
-of the stages and the success rates. Every training stage gets ``--profile``'s overrides
+of the stages and the success rates, and ``eval.json``: the final checkpoint's memory-on success
+per ``"<env-id>/<sub-tasks>"`` in ``recipes/bc_curriculum.py``'s format, which
+``recipes/ablation.py --budget chain`` reads as a finished cell. Every training stage gets ``--profile``'s overrides
 (``gm_rl/profiles.py``) and ``--set``'s after them.
 
 A rerun with a larger budget continues the chain: ``--dagger-rounds 4`` after 3 trains round 3
@@ -48,6 +50,7 @@ class Args:
     run_name: str = "hb_chain"
     env_id: str = "GM-HiddenBin-v1"
     profile: str = "hiddenbin"
+    seed: int = 0  # every training stage's seed (batch choice, diffusion noise, the encoder's pixel sampling)
     demos: int = 240
     demo_subtasks: str = "2,3,3,4,5"
     demo_workers: int = 2
@@ -141,6 +144,17 @@ def chain_table(args: Args, record: dict, sha: str = "") -> str:
     return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py " + " ".join(sys.argv[1:]) + "`", ""])
 
 
+def eval_summary(env_id: str, record: dict, sha: str, overrides: list) -> dict:
+    """``{"<env_id>/<k>": {success_rate, episodes (a count), outcomes, sha256}}``: the evaluations of
+    checkpoint bytes ``sha`` with exactly ``overrides`` (the memory-on ones), the latest per k."""
+    out = {}
+    for row in record["evals"]:
+        if row.get("sha256") == sha and row["overrides"] == overrides:
+            out[f"{env_id}/{row['num_subtasks']}"] = dict(success_rate=row["success_rate"], episodes=row["episodes"],
+                                                          outcomes=row.get("outcomes", {}), sha256=sha)
+    return out
+
+
 def main(argv=None):
     args = parse_args(argv)
     sys.path.insert(0, str(Path(__file__).parent))
@@ -167,7 +181,7 @@ def main(argv=None):
         return result
 
     # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
-    model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb",
+    model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
              *[x for o in args.overrides for x in ("--set", o)]]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
             "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]
@@ -259,6 +273,7 @@ def main(argv=None):
                                     success_rate=out["success_rate"], episodes=len(out["episodes"]),
                                     outcomes=out["outcomes"]))
         write_json(path, record)
+    write_json(home / "eval.json", eval_summary(args.env_id, record, sha, on))
     (home / "chain.md").write_text(chain_table(args, record, sha))
     print((home / "chain.md").read_text())
     return record

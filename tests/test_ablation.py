@@ -24,9 +24,9 @@ def load_recipe():
 # ---- pure functions ---------------------------------------------------------------------------
 def test_variants_names_order_and_overrides():
     names = list(ab.VARIANTS)
-    assert names[:10] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
-                          "soft_existence", "full", "decoupled", "two_view"]
-    assert names[10:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
+    assert names[:12] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
+                          "soft_existence", "full", "decoupled", "unified", "learned_write", "two_view"]
+    assert names[12:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
     assert ab.VARIANTS["full"] == []
     assert ab.VARIANTS["two_view"] == ["--cameras", "two_view"]
     assert ab.VARIANTS["capacity_512"] == ["--set", "memory.capacity=512"]
@@ -252,6 +252,99 @@ def test_write_results_replaces_only_the_block(tmp_path):
     assert text.startswith("# R\n\nkeep\n\n## Ablations (issue 6)\n\n" + ab.BEGIN)
     assert "Not run yet" not in text and "Budget `smoke`" in text and "recipes/ablation.py" in text
     assert text.endswith(ab.END + "\n")
+
+
+# ---- the chain budget: cells are recipes/chain.py runs ------------------------------------------
+PB = "GM-PutBack-v1"
+
+
+def _chain_argv(tmp_path, *extra):
+    return ["--budget", "chain", "--variants", "full,decoupled,unified", "--tasks", PB, "--horizons", "2,3",
+            "--seeds", "0", "--out", str(tmp_path / "abl"), "--demo-dir", str(tmp_path / "demos"), *extra]
+
+
+class FakeChain:
+    """Stands in for chain.main: writes chain.py's eval.json (episodes as a count) with chain.eval_summary."""
+
+    def __init__(self, chain):
+        self.chain, self.calls = chain, []
+
+    def __call__(self, argv):
+        a = self.chain.parse_args(argv)
+        home = Path(a.chain_dir) / a.run_name
+        home.mkdir(parents=True, exist_ok=True)
+        self.calls.append(a)
+        on = ["policy.pointer_filter=0.8"]
+        record = dict(evals=[dict(num_subtasks=int(k), overrides=on, sha256="x", success_rate=0.5 + 0.1 * int(k),
+                                  episodes=a.eval_episodes, outcomes={}) for k in a.eval_subtasks.split(",")])
+        (home / "eval.json").write_text(json.dumps(self.chain.eval_summary(a.env_id, record, "x", on)))
+
+
+def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs(tmp_path):
+    recipe = load_recipe()
+    fake = FakeChain(recipe.load_chain())
+    rows = recipe.main(_chain_argv(tmp_path), train_cell=fake)
+    # the profile already has the decoupled readout: `decoupled` is `full`'s run, `unified` its own
+    assert sorted(a.run_name for a in fake.calls) == sorted(ab.cell_run_name(v, PB, 0) for v in ("full", "unified"))
+    a = next(a for a in fake.calls if a.run_name.startswith("unified"))
+    assert (a.profile, a.demos, a.demo_subtasks, a.dagger_rounds, a.cue_iterations, a.steps_per_subtask) == \
+        ("putback", 240, "2,3,3", 1, 0, 60)
+    assert a.overrides == ["uma.readout=unified"] and (a.eval_episodes, a.eval_memory_off, a.seed) == (50, False, 0)
+    assert Path(a.chain_dir) == tmp_path / "abl" / "chain" and Path(a.out) == tmp_path / "abl" / "chain" / "runs"
+    by = {(r["variant"], r["horizon"]): r for r in rows}
+    assert by["decoupled", 3]["mean"] == by["full", 3]["mean"] == pytest.approx(0.8)
+    assert by["unified", 2]["episodes"] == 50  # chain.py's count of episodes, read as such
+    table = (tmp_path / "abl" / "table.md").read_text()
+    assert table.startswith("Budget `chain`") and "profile `putback`" in table and "PutBack k=3" in table
+    assert "`unified`" in table and "Cells finished: 3/3" in table
+    fake.calls.clear()
+    recipe.main(_chain_argv(tmp_path), train_cell=fake)
+    assert fake.calls == []  # finished cells are never recomputed
+
+
+@pytest.mark.parametrize("variant, match", [
+    ("token2d", "memory_type='gaussian'"),  # the profile's pointer prior has no 2D-token form
+    ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
+    ("fixed_eta", "does not use"),  # a gate the geometric write never reads: the same policy again
+    ("two_view", "--cameras"),  # chain.py takes only --set overrides
+])
+def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, variant, match):
+    recipe = load_recipe()
+    fake = FakeChain(recipe.load_chain())
+    with pytest.raises(SystemExit, match=match):
+        recipe.main(_chain_argv(tmp_path, "--variants", f"full,{variant}"), train_cell=fake)
+    assert fake.calls == []
+
+
+def test_chain_budget_refuses_a_task_without_a_measured_chain(tmp_path, capsys):
+    recipe = load_recipe()
+    with pytest.raises(SystemExit, match="GM-Sequence-v1"):
+        recipe.main(_chain_argv(tmp_path, "--tasks", "GM-Sequence-v1"), train_cell=FakeChain(recipe.load_chain()))
+    with pytest.raises(SystemExit):
+        recipe.parse_args(["--budget", "chain", "--profile", "putback"])  # set per cell
+    assert "--profile is set per cell" in capsys.readouterr().err
+
+
+def test_chain_eval_summary_keeps_the_current_checkpoints_memory_on_rows():
+    recipe = load_recipe()
+    chain = recipe.load_chain()
+    on = ["policy.pointer_filter=0.8"]
+    record = dict(evals=[dict(num_subtasks=2, overrides=on, sha256="old", success_rate=0.1, episodes=5),
+                         dict(num_subtasks=2, overrides=on, sha256="new", success_rate=0.9, episodes=50),
+                         dict(num_subtasks=2, overrides=on + ["policy.memory=False"], sha256="new", success_rate=0.0,
+                              episodes=50)])
+    out = chain.eval_summary(PB, record, "new", on)
+    assert list(out) == [f"{PB}/2"] and out[f"{PB}/2"]["success_rate"] == 0.9 and out[f"{PB}/2"]["episodes"] == 50
+    assert ab.cell_results(dict(variant="full", task=PB, seed=0, horizons=(2,), keys=[f"{PB}/2"]), _write(out)) == \
+        [dict(variant="full", task=PB, horizon=2, seed=0, success=0.9, episodes=50)]
+
+
+def _write(results) -> Path:
+    import tempfile
+
+    run = Path(tempfile.mkdtemp())
+    (run / "eval.json").write_text(json.dumps(results))
+    return run
 
 
 # ---- the real thing -------------------------------------------------------------------------

@@ -33,6 +33,10 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert config["policy"]["pointer_filter"] == 0.0  # and its inference setting did not
     assert (tmp_path / "dagger" / "smoke_dag" / "round_0").is_dir()
     assert "| 2 | off |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+    summary = json.loads((tmp_path / "chain" / "smoke" / "eval.json").read_text())  # what recipes/ablation.py reads
+    assert list(summary) == ["GM-HiddenBin-v1/2"] and summary["GM-HiddenBin-v1/2"]["episodes"] == 1
+    assert summary["GM-HiddenBin-v1/2"]["success_rate"] == record["evals"][0]["success_rate"]  # memory on
+    assert json.loads((tmp_path / "runs" / "smoke_dag_r0" / "config.json").read_text())["args"]["seed"] == 0
 
     before = dict(record["seconds"])
     again = chain.main(argv)  # everything finished: only the (instant) demonstration check runs again
