@@ -291,8 +291,10 @@ def budget_line(args: Args, grid: list[dict], bc=None) -> str:
     runs = {c["run_dir"] for c in grid}
     wall = 0.0
     for r in runs:
-        info = Path(r) / "cell.json"
-        if info.exists():
+        info, chain = Path(r) / "cell.json", Path(r) / "chain.json"
+        if chain.exists():  # a chain's own record: every stage and evaluation, also those run outside this grid
+            wall += sum(json.loads(chain.read_text()).get("seconds", {}).values())
+        elif info.exists():
             wall += sum(s.get("wall_s") or 0.0 for s in json.loads(info.read_text()).get("sessions", []))
     warning = " — **a smoke budget: these numbers mean nothing, it only exercises the pipeline**" \
         if args.budget == "smoke" else ""

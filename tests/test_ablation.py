@@ -278,6 +278,7 @@ class FakeChain:
         record = dict(evals=[dict(num_subtasks=int(k), overrides=on, sha256="x", success_rate=0.5 + 0.1 * int(k),
                                   episodes=a.eval_episodes, outcomes={}) for k in a.eval_subtasks.split(",")])
         (home / "eval.json").write_text(json.dumps(self.chain.eval_summary(a.env_id, record, "x", on)))
+        (home / "chain.json").write_text(json.dumps(dict(record, seconds={"2 behaviour cloning": 600.0})))
 
 
 def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs(tmp_path):
@@ -296,7 +297,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     assert by["unified", 2]["episodes"] == 50  # chain.py's count of episodes, read as such
     table = (tmp_path / "abl" / "table.md").read_text()
     assert table.startswith("Budget `chain`") and "profile `putback`" in table and "PutBack k=3" in table
-    assert "`unified`" in table and "Cells finished: 3/3" in table
+    assert "`unified`" in table and "Cells finished: 3/3 (2 runs, 20.0 min" in table  # chain.json's minutes
     fake.calls.clear()
     recipe.main(_chain_argv(tmp_path), train_cell=fake)
     assert fake.calls == []  # finished cells are never recomputed
