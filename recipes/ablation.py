@@ -316,12 +316,13 @@ def budget_line(args: Args, grid: list[dict], bc=None) -> str:
 def chain_budget_line(args: Args, grid: list[dict]) -> str:
     """The chain budget's description, one clause per task (its profile and chain differ)."""
     chain, parts = load_chain(), []
+    from evaluate import SEED  # chain.py evaluates on evaluate.py's default seeds (load_chain put recipes/ on the path)
     for task in dict.fromkeys(c["task"] for c in grid):
         a = chain.parse_args(next(c["argv"] for c in grid if c["task"] == task))
         parts.append(f"`{task}`: profile `{a.profile}`, {a.demos} demonstrations (sub-tasks {a.demo_subtasks}), "
                      f"{a.bc_iterations} single steps, {a.dagger_rounds} DAgger round(s) of {a.dagger_episodes} rollouts "
                      f"and {a.dagger_iterations} steps, {a.cue_iterations} memory-cue passes, {a.colour_iterations} "
-                     f"colour-match steps; {a.eval_episodes} evaluation episodes per k (seeds 10000+, at most "
+                     f"colour-match steps; {a.eval_episodes} evaluation episodes per k (seeds {SEED}+, at most "
                      f"{a.steps_per_subtask} steps per sub-task) with the profile's inference settings")
     extra = f"; extra chain.py arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
     return (f"Budget `{args.budget}`: each cell is one `recipes/chain.py` run, issue 5's measured chain. "
@@ -370,8 +371,9 @@ def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None 
     units = list(units.values())
     if args.dry_run:
         for c in units:
+            started = "chain.json" if args.budget in CHAIN_BUDGETS else "checkpoint.pt"  # what a killed cell leaves
             state = "done" if ab.cell_done(c["run_dir"], c["keys"]) else \
-                "resumes" if (Path(c["run_dir"]) / "checkpoint.pt").exists() else "todo"
+                "resumes" if (Path(c["run_dir"]) / started).exists() else "todo"
             also = [g["variant"] for g in grid if g["run_dir"] == c["run_dir"] and g["variant"] != c["run_variant"]]
             print(f"{state:8s} {c['run_dir']}" + (f" (also {', '.join(also)})" if also else ""))
             print(f"         {'chain' if args.budget in CHAIN_BUDGETS else 'bc_curriculum'}.py {shlex.join(c['argv'])}")
