@@ -159,8 +159,30 @@ def summarise(results: list[dict]) -> list[dict]:
     for (variant, task, horizon), rs in groups.items():
         mean, std = _mean_std([float(r["success"]) for r in rs])
         rows.append(dict(variant=variant, task=task, horizon=horizon, mean=mean, std=std, seeds=len(rs),
-                         episodes=sum(int(r.get("episodes", 0)) for r in rs)))
+                         episodes=sum(int(r.get("episodes", 0)) for r in rs),
+                         successes=sum(round(float(r["success"]) * int(r.get("episodes", 0))) for r in rs)))
     return rows
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval (0..1) of a success rate from ``successes`` of ``n`` episodes
+    (default z: 95%). Unlike the normal approximation it stays inside [0, 1] and is not empty
+    at 0 or n successes, the common case here (e.g. a memory-off policy at 0/50)."""
+    if n <= 0 or not 0 <= successes <= n:
+        raise ValueError(f"wilson_interval: expected 0 <= successes <= n and n > 0, got {successes} of {n}")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def row_labels() -> dict[str, str]:
+    """variant -> its first row label in ``LAYOUT`` (e.g. for a plot's legend)."""
+    labels: dict[str, str] = {}
+    for _, entries in LAYOUT:
+        for v, label in entries:
+            labels.setdefault(v, label)
+    return {**labels, "full": "full model"}  # the reference row: each group labels it its own way
 
 
 def _short(task: str) -> str:

@@ -316,3 +316,44 @@ def behaviour_figures(episodes: list, body_names, *, out: str, prefix: str, titl
             title=f"memory of episode {show} from the front camera (blue = preserve, red = update), {title}")
         result.update(render_steps=times, render_log_range=[lo, hi])
     return result
+
+
+def plot_success_by_horizon(rows: list, path: str, *, labels: dict | None = None, title: str = "") -> str:
+    """Success rate against the number of sub-tasks: one panel per task, one line per variant.
+
+    ``rows``: ``gm_rl.ablation.summarise`` rows (variant, task, horizon, mean 0..1, episodes,
+    successes; pooled over seeds); ``labels``: variant -> legend text (default: the name). Bars are
+    the 95% Wilson interval of the pooled episodes, so a single seed still shows how far 50
+    episodes can be trusted. Returns ``path``."""
+    import matplotlib.pyplot as plt
+
+    from gm_rl.ablation import wilson_interval
+
+    if not rows:
+        raise ValueError("plot_success_by_horizon: no rows (expected gm_rl.ablation.summarise rows)")
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 0.8, 3.6), squeeze=False, sharey=True)
+    for ax, task in zip(axes[0], tasks):
+        for i, variant in enumerate(dict.fromkeys(r["variant"] for r in rows if r["task"] == task)):
+            rs = sorted((r for r in rows if r["task"] == task and r["variant"] == variant), key=lambda r: r["horizon"])
+            ks = np.array([int(r["horizon"]) for r in rs])
+            mean = np.array([100 * r["mean"] for r in rs])
+            lo, hi = np.array([[100 * b for b in wilson_interval(int(r["successes"]), int(r["episodes"]))]
+                               for r in rs]).T
+            seeds = max(int(r.get("seeds", 1)) for r in rs)
+            name = (labels or {}).get(variant, variant)
+            ax.errorbar(ks + 0.04 * (i - 1), mean, yerr=[mean - lo, hi - mean], marker="o", capsize=3,
+                        label=f"{name} ({seeds} seed{'s' * (seeds > 1)})")
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("sub-tasks per episode")
+        ax.set_xticks(sorted({int(r["horizon"]) for r in rows if r["task"] == task}))
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success (%), bars: 95% Wilson interval")
+    axes[0][-1].legend(fontsize=7, loc="best")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+

@@ -39,8 +39,11 @@ field named; with ``--no-collect`` every cell's dataset must exist.
 
 Outputs, rewritten after every finished cell and at the end: ``<out>/results.csv`` (one row per
 variant x task x horizon x seed), ``<out>/summary.csv`` (mean and std over seeds), ``<out>/table.md``
-(the paper-style table; it states its budget). ``--write-results`` also replaces the block between
-``<!-- ablation:begin -->`` and ``<!-- ablation:end -->`` in docs/RESULTS.md. Cells live in
+(the paper-style table; it states its budget), ``<out>/success_by_horizon.png`` (success against the
+number of sub-tasks, one panel per task, one line per variant, 95% Wilson intervals of the pooled
+episodes). ``--write-results`` also replaces the block between ``<!-- ablation:begin -->`` and
+``<!-- ablation:end -->`` in docs/RESULTS.md, and copies the figure beside it (``FIGURE``), linked
+from the block. Cells live in
 ``<out>/<budget>/<variant>__<task>__s<seed>/`` (bc_curriculum's run folder).
 """
 from __future__ import annotations
@@ -49,6 +52,7 @@ import argparse
 import importlib.util
 import json
 import shlex
+import shutil
 import sys
 import time
 import traceback
@@ -78,6 +82,8 @@ class Args:
     dry_run: bool = False  # print the cells and their state, run nothing
     bc_args: list = field(default_factory=list)  # passed through to every bc_curriculum run
 
+
+FIGURE = "ablation_success_by_horizon.png"  # --write-results' copy, beside --results-md
 
 # bc_curriculum arguments of each budget (the cell's own flags come after, so they win).
 BUDGETS: dict[str, list[str]] = {
@@ -344,15 +350,29 @@ def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None =
     table = ab.markdown_table(rows, columns=columns, budget=budget_line(args, grid, bc),
                               failed=sorted({(c["variant"], c["task"]) for c in failed}),
                               variants=list(dict.fromkeys(c["variant"] for c in grid)))
+    from gm_rl.plots import plot_success_by_horizon  # (matplotlib: only once there is something to draw)
+
+    out.mkdir(parents=True, exist_ok=True)
+    figure = None
     if results:
         ab.write_csv(out / "results.csv", results)
         ab.write_csv(out / "summary.csv", rows)
-    out.mkdir(parents=True, exist_ok=True)
+        labels, same = ab.row_labels(), {}  # one line for variants that share one run on every task
+        for c in grid:
+            same.setdefault(c["variant"], set()).add(c["run_variant"])
+        same = {v: r.pop() for v, r in same.items() if len(r) == 1 and r != {v}}
+        for v, r in same.items():
+            labels[r] = f"{labels.get(r, r)} = {v} (one run)"
+        figure = plot_success_by_horizon([r for r in rows if r["variant"] not in same], str(out / "success_by_horizon.png"),
+                                         labels=labels, title=f"recipes/ablation.py --budget {args.budget}")
     (out / "table.md").write_text(table)
     if args.write_results:
         md = Path(args.results_md)
         stamp = time.strftime("%Y-%m-%d %H:%M")
         block = f"{table}\n_Written {stamp} by `{command or 'bash scripts/gm python recipes/ablation.py'}`._"
+        if figure:  # beside the results file, so the block links it by name
+            shutil.copyfile(figure, md.with_name(FIGURE))
+            block += f"\n\n![success by number of sub-tasks, one line per variant]({FIGURE})"
         md.write_text(ab.replace_block(md.read_text(), block))
     return table
 

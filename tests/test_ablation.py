@@ -78,7 +78,29 @@ def test_summarise_mean_std_over_seeds():
     full2 = next(r for r in rows if r["variant"] == "full" and r["horizon"] == 2)
     assert full2["mean"] == pytest.approx(0.6)
     assert full2["std"] == pytest.approx((2 * 0.1 ** 2 / 3) ** 0.5)  # population std of -0.1, 0, 0.1
-    assert (full2["seeds"], full2["episodes"]) == (3, 30)
+    assert (full2["seeds"], full2["episodes"], full2["successes"]) == (3, 30, 5 + 6 + 7)
+
+
+def test_wilson_interval():
+    lo, hi = ab.wilson_interval(0, 50)
+    assert lo == 0.0 and hi == pytest.approx(0.0713, abs=1e-4)  # not empty at 0 successes
+    lo, hi = ab.wilson_interval(47, 50)
+    assert (lo, hi) == (pytest.approx(0.8378, abs=1e-4), pytest.approx(0.9794, abs=1e-4))
+    assert ab.wilson_interval(3, 50)[0] == pytest.approx(1 - hi) and ab.wilson_interval(3, 50)[1] == pytest.approx(1 - lo)
+    for bad in ((1, 0), (-1, 10), (11, 10)):
+        with pytest.raises(ValueError, match="successes <= n"):
+            ab.wilson_interval(*bad)
+
+
+def test_success_by_horizon_plot(tmp_path):
+    from gm_rl.plots import plot_success_by_horizon
+
+    rows = ab.summarise(_rows())
+    path = plot_success_by_horizon(rows, str(tmp_path / "s.png"), labels=ab.row_labels(), title="t")
+    assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert ab.row_labels()["no_memory"].startswith("no memory")
+    with pytest.raises(ValueError, match="no rows"):
+        plot_success_by_horizon([], str(tmp_path / "e.png"))
 
 
 def test_markdown_table_paper_format():
@@ -252,6 +274,8 @@ def test_write_results_replaces_only_the_block(tmp_path):
     assert text.startswith("# R\n\nkeep\n\n## Ablations (issue 6)\n\n" + ab.BEGIN)
     assert "Not run yet" not in text and "Budget `smoke`" in text and "recipes/ablation.py" in text
     assert text.endswith(ab.END + "\n")
+    assert f"]({recipe.FIGURE})" in text and (tmp_path / recipe.FIGURE).read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "abl" / "success_by_horizon.png").exists()
 
 
 # ---- the chain budget: cells are recipes/chain.py runs ------------------------------------------
