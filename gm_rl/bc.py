@@ -510,23 +510,37 @@ def task_cube_colours(env_id) -> dict:
 
 
 def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel: bool = False,
-                  expert_inputs: bool = False) -> list:
+                  expert_inputs: bool = False, cache_dir=None) -> list:
     """Cache every (or the listed) episode of a ``DemoDataset`` for ``SequenceBC``: list of [T_i].
 
     ``relabel``: first replace each episode's actions by the current scripted expert's
     (``gm_rl.data.relabel``), e.g. after an expert changed. ``expert_inputs``: keep the expert's
-    privileged inputs in the cache (``gm_rl.data.tcp_jitter`` relabels moved steps with them)."""
+    privileged inputs in the cache (``gm_rl.data.tcp_jitter`` relabels moved steps with them).
+    ``cache_dir``: keep the result on disk there and reuse it when nothing it depends on changed
+    (``gm_rl.data.episode_cache``; the same episodes, bytes for bytes)."""
     from gm_rl.data.relabel import expert_for, relabel_actions
 
     encoder = _find_encoder(policy)
     text = find_module(policy, TextEncoder)
+    indices = range(len(dataset)) if indices is None else indices
+    if cache_dir:
+        from gm_rl.config import as_dict
+        from gm_rl.data import episode_cache
+
+        try:
+            radius = find_module(policy, TargetPointer).ghost_radius  # (replay_ghosts reads it)
+        except KeyError:
+            radius = None
+        key = episode_cache.cache_key(dataset, list(indices), encoder=encoder, text=text, ghost_radius=radius,
+                                      config=as_dict(policy.config), flags=dict(relabel=relabel, expert_inputs=expert_inputs))
+        return episode_cache.cached(cache_dir, key, encoder, progress=progress, compute=lambda: cache_dataset(
+            dataset, policy, indices, progress=progress, relabel=relabel, expert_inputs=expert_inputs))
     expert = expert_for(dataset) if relabel or expert_inputs else None
     keep = tuple(expert.in_keys) if expert_inputs else ()
     ghosts = policy.config.policy.pointer_ghosts
     if ghosts:  # the goal pointer's ghost candidates, replayed once over the cache (gm_rl.ghost_replay)
         check_ghost_config(policy.config)
         keep = keep + tuple(k for k in GOAL_KEYS if k not in keep)
-    indices = range(len(dataset)) if indices is None else indices
     out = []
     for i in tqdm(list(indices), desc="caching encoder outputs", disable=not progress):
         episode = dataset.episode(i)

@@ -51,6 +51,7 @@ class Args:
     demo_workers: int = 2
     collect: bool = True  # False: train on the demonstrations already on disk (e.g. while collection runs)
     extra_data: str = ""  # comma list of more dataset roots trained on in full (e.g. DAgger rounds: recipes/dagger.py)
+    cache_dir: str = ""  # keep the cached encoder outputs and ghost banks on disk there, reused while nothing they depend on changes (gm_rl.data.episode_cache; "": recompute)
     relabel: bool = False  # label every training step with the current scripted expert (gm_rl.data.relabel)
     tcp_jitter: float = 0.0  # metres: phase-1 steps get their TCP moved by N(0, s^2) and the expert's label there (gm_rl.data.tcp_jitter)
     tcp_jitter_share: float = 0.5  # the share of each phase-1 batch that --tcp-jitter moves
@@ -246,13 +247,15 @@ def main(argv=None):
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
-        episodes += cache_dataset(ds, policy, idx, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0)
+        episodes += cache_dataset(ds, policy, idx, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0,
+                                  cache_dir=args.cache_dir or None)
         subtasks += [ds.metas[i]["num_subtasks"] for i in idx]
     for root in [r for r in args.extra_data.split(",") if r]:
         ds = DemoDataset(root)
         if lead:
             print(f"extra data {root}: {ds}")
-        episodes += cache_dataset(ds, policy, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0)
+        episodes += cache_dataset(ds, policy, progress=lead, relabel=args.relabel, expert_inputs=args.tcp_jitter > 0,
+                                  cache_dir=args.cache_dir or None)
         subtasks += [m["num_subtasks"] for m in ds.metas]
     jitter_expert = expert_for(datasets[env_ids[0]]) if args.tcp_jitter > 0 else None
     fit_normalizers(policy, episodes)  # a resumed run overwrites these with the checkpoint's (same data: same values)

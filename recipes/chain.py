@@ -20,6 +20,9 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     and with the memory off at the largest count (issue 5's contrast). The profile's inference
     settings (``gm_rl.profiles.INFERENCE``, e.g. ``policy.pointer_filter=0.8``), then ``--eval-set``'s,
     apply to these only.
+Each stage caches its episodes' frozen-encoder outputs (and ghost banks) in ``--cache-dir``, so a
+later stage, or a rerun, reads the same demonstrations back instead of computing them again
+(``gm_rl.data.episode_cache``; about 7 min per PutBack stage on 2 cores, ~5 GB of disk per entry).
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates, and ``eval.json``: the final checkpoint's memory-on success
@@ -75,6 +78,7 @@ class Args:
     wandb: bool = False  # metrics.csv always; --wandb adds the training recipe's offline wandb runs
     demo_dir: str = "data/demos"
     dagger_dir: str = "data/dagger"
+    cache_dir: str = "data/cache"  # the stages' cached encoder outputs and ghost banks, computed once (gm_rl.data.episode_cache; "": each stage recomputes)
     out: str = "runs/bc_curriculum"
     chain_dir: str = "runs/chain"
     overrides: list = field(default_factory=list)  # --set section.field=value, after the profile's
@@ -182,6 +186,7 @@ def main(argv=None):
 
     # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
     model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
+             "--cache-dir", args.cache_dir,
              *[x for o in args.overrides for x in ("--set", o)]]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
             "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]

@@ -17,8 +17,10 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
             "--eval-episodes", "1",
             "--eval-subtasks", "2", "--eval-workers", "0", "--steps-per-subtask", "15",
             "--demo-dir", str(tmp_path / "demos"), "--dagger-dir", str(tmp_path / "dagger"),
-            "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain")]
+            "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain"), "--cache-dir", str(tmp_path / "cache")]
     record = chain.main(argv)
+    # the stages after behaviour cloning read its demonstrations back (one entry), and the round once (another)
+    assert len(list((tmp_path / "cache").glob("*.pt"))) == 2
     f = "policy.pointer_filter=0.8"  # the hiddenbin profile's inference setting: evaluations only
     stages = ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory cue", "5 object colour", f"eval 2 {f} x1",
               f"eval 2 memory off {f} x1"]
