@@ -4,6 +4,7 @@
         --tasks GM-HiddenBin-v1 --horizons 2 --seeds 0 --no-collect --demos 16 --demo-subtasks 2,3
     bash scripts/gm python recipes/ablation.py --budget cpu --write-results      # the whole grid (days on 2 cores)
     bash scripts/gm python recipes/ablation.py --budget cpu --dry-run            # the cells and their state
+    bash scripts/gm python recipes/ablation.py --budget cpu --report-only --write-results  # tables of what finished
     bash scripts/gm python recipes/ablation.py --budget chain --variants full,unified --tasks GM-PutBack-v1 \
         --horizons 2,3 --seeds 0 --demo-dir data/demos_funnel                    # issue 5's chain per cell
 
@@ -80,6 +81,7 @@ class Args:
     write_results: bool = False  # replace the ablation block of --results-md
     results_md: str = "docs/RESULTS.md"
     dry_run: bool = False  # print the cells and their state, run nothing
+    report_only: bool = False  # write the outputs from the evaluations already finished, run nothing
     bc_args: list = field(default_factory=list)  # passed through to every bc_curriculum run
 
 
@@ -130,6 +132,9 @@ def parse_args(argv=None) -> Args:
     p.add_argument("--write-results", action=argparse.BooleanOptionalAction, default=d.write_results)
     p.add_argument("--results-md", default=d.results_md)
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--report-only", action="store_true",
+                   help="write the tables and the figure (and with --write-results the block) from what has finished; "
+                        "train and evaluate nothing (e.g. while a cell is still running elsewhere)")
     known, extra = p.parse_known_args(argv)
     for flag in CELL_FLAGS:
         if any(a == flag or a.startswith(flag + "=") for a in extra):
@@ -399,7 +404,7 @@ def run_grid(args: Args, train_cell=bc_train_cell, bc=None, command: str | None 
             print(f"         {'chain' if args.budget in CHAIN_BUDGETS else 'bc_curriculum'}.py {shlex.join(c['argv'])}")
         return [], []
     failed = []
-    bar = tqdm(units, desc="ablation", unit="cell", disable=not progress)
+    bar = tqdm([] if args.report_only else units, desc="ablation", unit="cell", disable=not progress)
     try:
         for c in bar:
             bar.set_postfix_str(c["run_name"])

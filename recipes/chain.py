@@ -22,12 +22,14 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     apply to these only.
 Each stage caches its episodes' frozen-encoder outputs (and ghost banks) in ``--cache-dir``, so a
 later stage, or a rerun, reads the same demonstrations back instead of computing them again
-(``gm_rl.data.episode_cache``; about 7 min per PutBack stage on 2 cores, ~5 GB of disk per entry).
+(``gm_rl.data.episode_cache``; about 7 min per PutBack stage on 2 cores, 2.7 GB of disk for its 240
+demonstrations).
 The wall time of each stage lands in ``runs/chain/<run-name>/chain.json`` (summed over restarts;
 evaluations listed apart, as issue 5's budget counts training only), with ``chain.md``, a table
 of the stages and the success rates, and ``eval.json``: the final checkpoint's memory-on success
-per ``"<env-id>/<sub-tasks>"`` in ``recipes/bc_curriculum.py``'s format, which
-``recipes/ablation.py --budget chain`` reads as a finished cell. Every training stage gets ``--profile``'s overrides
+per ``"<env-id>/<sub-tasks>"`` in ``recipes/bc_curriculum.py``'s format, rewritten after each
+evaluation, which ``recipes/ablation.py --budget chain`` reads (a finished cell once it has every
+sub-task count). Every training stage gets ``--profile``'s overrides
 (``gm_rl/profiles.py``) and ``--set``'s after them.
 
 A rerun with a larger budget continues the chain: ``--dagger-rounds 4`` after 3 trains round 3
@@ -278,6 +280,7 @@ def main(argv=None):
                                     success_rate=out["success_rate"], episodes=len(out["episodes"]),
                                     outcomes=out["outcomes"]))
         write_json(path, record)
+        write_json(home / "eval.json", eval_summary(args.env_id, record, sha, on))  # a killed chain keeps what it measured
     write_json(home / "eval.json", eval_summary(args.env_id, record, sha, on))
     (home / "chain.md").write_text(chain_table(args, record, sha))
     print((home / "chain.md").read_text())

@@ -184,6 +184,10 @@ def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
     out = tmp_path / "abl"
     assert (out / "table.md").exists() and len((out / "results.csv").read_text().splitlines()) == 1 + 2 * 2
 
+    report = FakeTrainer(bc)  # the outputs of what finished, nothing run (the killed cell stays as it is)
+    recipe.main(_argv(tmp_path, "--report-only"), train_cell=report)
+    assert report.calls == [] and "Cells finished: 2/6" in (out / "table.md").read_text()
+
     fake2 = FakeTrainer(bc)
     rows = recipe.main(_argv(tmp_path), train_cell=fake2)
     assert fake2.calls[0] == first[2] and fake2.resumed == [first[2]]  # the killed cell resumes
