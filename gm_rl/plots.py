@@ -350,10 +350,11 @@ def plot_success_by_horizon(rows: list, path: str, *, labels: dict | None = None
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success (%), bars: 95% Wilson interval")
-    axes[0][-1].legend(fontsize=7, loc="best")
+    handles, names = axes[0][-1].get_legend_handles_labels()
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.legend(handles, names, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # (the legend sits under the panels, clear of the lines)
     plt.close(fig)
     return path
 
