@@ -261,6 +261,61 @@ def write_csv(path, rows: list[dict]) -> None:
     os.replace(tmp, path)
 
 
+# The committed record of finished cells (docs/ablation_results.csv): runs live on one machine, the
+# record travels with the repository, so a table written on a fresh machine keeps the earlier cells.
+RECORD_FIELDS = ("budget", "variant", "run", "task", "horizon", "seed", "success", "successes", "episodes",
+                 "wall_min", "written")
+
+
+def read_record(path) -> list[dict]:
+    """The rows of a results record (``RECORD_FIELDS``; ``[]`` if the file does not exist), typed:
+    horizon, seed, successes, episodes int; success, wall_min float (wall_min may be None).
+    Raises ValueError naming the file, the row and the missing field or the bad value."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    with open(path, newline="") as f:
+        for i, raw in enumerate(csv.DictReader(f), start=2):  # line 1 is the header
+            missing = [k for k in RECORD_FIELDS if k != "wall_min" and not raw.get(k)]
+            if missing:
+                raise ValueError(f"{path}, line {i}: missing {missing} (expected the fields {list(RECORD_FIELDS)})")
+            try:
+                row = dict(raw, horizon=int(raw["horizon"]), seed=int(raw["seed"]), success=float(raw["success"]),
+                           successes=int(raw["successes"]), episodes=int(raw["episodes"]),
+                           wall_min=float(raw["wall_min"]) if raw.get("wall_min") else None)
+            except ValueError as err:
+                raise ValueError(f"{path}, line {i}: {err} (horizon, seed, successes, episodes are integers; "
+                                 "success in 0..1)") from None
+            if not 0.0 <= row["success"] <= 1.0:
+                raise ValueError(f"{path}, line {i}: success={row['success']}, expected a rate in 0..1")
+            rows.append(row)
+    return rows
+
+
+def _record_key(r: dict) -> tuple:
+    return r["budget"], r["variant"], r["task"], int(r["horizon"]), int(r["seed"])
+
+
+def merge_record(record: list[dict], results: list[dict]) -> list[dict]:
+    """The record updated with this machine's ``results`` (rows with every ``RECORD_FIELDS`` key):
+    a result replaces the recorded row of the same budget, variant, task, horizon and seed; recorded
+    rows this machine has no result for are kept (their runs were on another machine); a result equal
+    to its recorded row (success and episodes) keeps the row's ``written`` date. Order: the record's
+    rows first (replaced in place), then new ones."""
+    new = {_record_key(r): r for r in results}
+
+    def updated(old: dict) -> dict:
+        r = new.pop(_record_key(old), None)
+        if r is None:
+            return old
+        same = math.isclose(float(r["success"]), float(old["success"])) and int(r["episodes"]) == int(old["episodes"])
+        return {**r, "written": old["written"]} if same else r
+
+    merged = [updated(r) for r in record]
+    return merged + list(new.values())
+
+
 BEGIN, END = "<!-- ablation:begin -->", "<!-- ablation:end -->"
 
 

@@ -44,7 +44,11 @@ variant x task x horizon x seed), ``<out>/summary.csv`` (mean and std over seeds
 number of sub-tasks, one panel per task, one line per variant, 95% Wilson intervals of the pooled
 episodes). ``--write-results`` also replaces the block between ``<!-- ablation:begin -->`` and
 ``<!-- ablation:end -->`` in docs/RESULTS.md, and copies the figure beside it (``FIGURE``), linked
-from the block. Cells live in
+from the block. It first updates the committed record beside it, ``docs/ablation_results.csv``
+(``RECORD``: one row per budget x variant x task x horizon x seed that ever finished), with this
+machine's results and makes the block, figure included, from the record's rows of the budget: a
+grid run on a fresh machine, where earlier cells' run folders are gone, keeps their rows (the block
+names them), and a cell finished here replaces its recorded row. Cells live in
 ``<out>/<budget>/<variant>__<task>__s<seed>/`` (bc_curriculum's run folder).
 """
 from __future__ import annotations
@@ -86,6 +90,7 @@ class Args:
 
 
 FIGURE = "ablation_success_by_horizon.png"  # --write-results' copy, beside --results-md
+RECORD = "ablation_results.csv"  # --write-results' record of every finished cell (all budgets), beside --results-md
 
 # bc_curriculum arguments of each budget (the cell's own flags come after, so they win).
 BUDGETS: dict[str, list[str]] = {
@@ -295,25 +300,51 @@ def plan(args: Args, bc=None) -> list[dict]:
     return grid
 
 
-def budget_line(args: Args, grid: list[dict], bc=None) -> str:
-    """What the table's numbers were trained and evaluated with (from the resolved arguments)."""
+def run_wall_min(run_dir) -> float | None:
+    """Minutes of wall time a run has taken (its chain.json's stages and evaluations, also those run
+    outside this grid, or its cell.json sessions); None if neither exists."""
+    info, chain = Path(run_dir) / "cell.json", Path(run_dir) / "chain.json"
+    if chain.exists():
+        return sum(json.loads(chain.read_text()).get("seconds", {}).values()) / 60
+    if info.exists():
+        return sum(s.get("wall_s") or 0.0 for s in json.loads(info.read_text()).get("sessions", [])) / 60
+    return None
+
+
+def record_rows(args: Args, grid: list[dict]) -> list[dict]:
+    """This machine's finished horizons as rows of the results record (``ab.RECORD_FIELDS``)."""
+    rows, stamp = [], time.strftime("%Y-%m-%d")
+    for c in grid:
+        wall = run_wall_min(c["run_dir"])
+        for r in ab.cell_results(c, c["run_dir"]):
+            rows.append(dict(budget=args.budget, variant=r["variant"], run=c["run_variant"], task=r["task"],
+                             horizon=r["horizon"], seed=r["seed"], success=r["success"],
+                             successes=round(r["success"] * r["episodes"]), episodes=r["episodes"],
+                             wall_min=None if wall is None else round(wall, 1), written=stamp))
+    return rows
+
+
+def budget_line(args: Args, grid: list[dict], bc=None, carried=(), tasks=None) -> str:
+    """What the table's numbers were trained and evaluated with (from the resolved arguments), and
+    how much of it finished: the grid's cells on this machine, and the record's ``carried`` rows
+    (runs on another machine). ``tasks``: the table's tasks (default: the grid's)."""
     bc = bc or load_bc()
     done = sum(ab.cell_done(c["run_dir"], c["keys"]) for c in grid)
     runs = {c["run_dir"] for c in grid}
-    wall = 0.0
-    for r in runs:
-        info, chain = Path(r) / "cell.json", Path(r) / "chain.json"
-        if chain.exists():  # a chain's own record: every stage and evaluation, also those run outside this grid
-            wall += sum(json.loads(chain.read_text()).get("seconds", {}).values())
-        elif info.exists():
-            wall += sum(s.get("wall_s") or 0.0 for s in json.loads(info.read_text()).get("sessions", []))
+    wall = sum(run_wall_min(r) or 0.0 for r in runs)
     warning = " — **a smoke budget: these numbers mean nothing, it only exercises the pipeline**" \
         if args.budget == "smoke" else ""
-    seeds = sorted({c["seed"] for c in grid})
+    seeds = sorted({c["seed"] for c in grid} | {int(r["seed"]) for r in carried})
     tail = (f"mean ± std (population) over training seeds {seeds}; success in %; Δ = mean difference to `no_memory` "
-            f"in points. Cells finished: {done}/{len(grid)} ({len(runs)} runs, {wall / 60:.1f} min of cell wall time).")
+            f"in points. Cells finished on this machine: {done}/{len(grid)} ({len(runs)} runs, {wall:.1f} min of "
+            "cell wall time).")
+    if carried:
+        cells = sorted({(r["variant"], r["task"], int(r["seed"])) for r in carried})
+        names = ", ".join(f"`{v}` {ab._short(t)} s{s}" for v, t, s in cells)
+        tail += (f" Kept from the record `{RECORD}` (runs on earlier machines): {len(carried)} rows of "
+                 f"{len(cells)} cells ({names}).")
     if args.budget in CHAIN_BUDGETS:
-        return chain_budget_line(args, grid) + " " + tail
+        return chain_budget_line(args, grid, tasks) + " " + tail
     a = bc.parse_args(grid[0]["argv"])
     extra = f"; extra bc_curriculum arguments `{shlex.join(args.bc_args)}`" if args.bc_args else ""
     return (f"Budget `{args.budget}`{warning}: preset `{a.preset}`, {a.image_size}x{a.image_size} images, "
@@ -324,12 +355,15 @@ def budget_line(args: Args, grid: list[dict], bc=None) -> str:
             f"steps per sub-task){extra}; " + tail)
 
 
-def chain_budget_line(args: Args, grid: list[dict]) -> str:
-    """The chain budget's description, one clause per task (its profile and chain differ)."""
+def chain_budget_line(args: Args, grid: list[dict], tasks=None) -> str:
+    """The chain budget's description, one clause per task (its profile and chain differ); a task
+    the grid does not run (a recorded one) is described by its ``full`` cell's arguments."""
     chain, parts = load_chain(), []
     from evaluate import SEED  # chain.py evaluates on evaluate.py's default seeds (load_chain put recipes/ on the path)
-    for task in dict.fromkeys(c["task"] for c in grid):
-        a = chain.parse_args(next(c["argv"] for c in grid if c["task"] == task))
+    for task in tasks or dict.fromkeys(c["task"] for c in grid):
+        argv = next((c["argv"] for c in grid if c["task"] == task), None) \
+            or cell_argv(args, "full", task, 0, "probe", grid[0]["horizons"])
+        a = chain.parse_args(argv)
         parts.append(f"`{task}`: profile `{a.profile}`, {a.demos} demonstrations (sub-tasks {a.demo_subtasks}), "
                      f"{a.bc_iterations} single steps, {a.dagger_rounds} DAgger round(s) of {a.dagger_episodes} rollouts "
                      f"and {a.dagger_iterations} steps, {a.cue_iterations} memory-cue passes, {a.colour_iterations} "
@@ -343,28 +377,40 @@ def chain_budget_line(args: Args, grid: list[dict]) -> str:
 
 
 def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None = None, bc=None) -> str:
-    """results.csv, summary.csv and table.md under --out (and the RESULTS.md block with
-    --write-results) from every finished horizon of the grid; returns the table."""
-    results = []
-    for c in grid:
-        for r in ab.cell_results(c, c["run_dir"]):
-            results.append({**r, "run_dir": c["run_dir"]})
+    """results.csv, summary.csv and table.md under --out from every finished horizon of the grid;
+    returns the table. With --write-results the table, the figure and the RESULTS.md block are made
+    from the record beside --results-md (``RECORD``) updated with this machine's results, which is
+    written back: rows of the budget from runs on earlier machines stay in the table."""
+    local = record_rows(args, grid)
+    results, carried = local, []
+    record_path = Path(args.results_md).with_name(RECORD)
+    if args.write_results:
+        record = ab.merge_record(ab.read_record(record_path), local)
+        results = [r for r in record if r["budget"] == args.budget]
+        here = {(r["variant"], r["task"], r["horizon"], r["seed"]) for r in local}
+        carried = [r for r in results if (r["variant"], r["task"], r["horizon"], r["seed"]) not in here]
     out = Path(args.out)
     rows = ab.summarise(results)
-    columns = [(t, h) for t in dict.fromkeys(c["task"] for c in grid) for h in grid[0]["horizons"]]
-    table = ab.markdown_table(rows, columns=columns, budget=budget_line(args, grid, bc),
+    tasks = list(dict.fromkeys([*(c["task"] for c in grid), *(r["task"] for r in results)]))
+    grid_tasks = {c["task"] for c in grid}
+    columns = [(t, h) for t in tasks for h in sorted({*(grid[0]["horizons"] if t in grid_tasks else []),
+                                                      *(int(r["horizon"]) for r in results if r["task"] == t)})]
+    shown = {c["variant"] for c in grid} | {r["variant"] for r in results}
+    table = ab.markdown_table(rows, columns=columns, budget=budget_line(args, grid, bc, carried, tasks),
                               failed=sorted({(c["variant"], c["task"]) for c in failed}),
-                              variants=list(dict.fromkeys(c["variant"] for c in grid)))
+                              variants=[v for v in ab.VARIANTS if v in shown])
     from gm_rl.plots import plot_success_by_horizon  # (matplotlib: only once there is something to draw)
 
     out.mkdir(parents=True, exist_ok=True)
     figure = None
+    if local:
+        runs = {c["run_variant"]: c["run_dir"] for c in grid}
+        ab.write_csv(out / "results.csv", [{**r, "run_dir": runs[r["run"]]} for r in local])
+        ab.write_csv(out / "summary.csv", ab.summarise(local))
     if results:
-        ab.write_csv(out / "results.csv", results)
-        ab.write_csv(out / "summary.csv", rows)
         labels, same = ab.row_labels(), {}  # one line for variants that share one run on every task
-        for c in grid:
-            same.setdefault(c["variant"], set()).add(c["run_variant"])
+        for r in results:
+            same.setdefault(r["variant"], set()).add(r["run"])
         same = {v: r.pop() for v, r in same.items() if len(r) == 1 and r != {v}}
         for v, r in same.items():
             labels[r] = f"{labels.get(r, r)} = {v} (one run)"
@@ -373,11 +419,13 @@ def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None =
     (out / "table.md").write_text(table)
     if args.write_results:
         md = Path(args.results_md)
+        ab.write_csv(record_path, record)
         stamp = time.strftime("%Y-%m-%d %H:%M")
         block = f"{table}\n_Written {stamp} by `{command or 'bash scripts/gm python recipes/ablation.py'}`._"
         if figure:  # beside the results file, so the block links it by name
             shutil.copyfile(figure, md.with_name(FIGURE))
             block += f"\n\n![success by number of sub-tasks, one line per variant]({FIGURE})"
+        block += f"\n\nEvery finished cell, one row per variant x task x horizon x seed: [`{RECORD}`]({RECORD})."
         md.write_text(ab.replace_block(md.read_text(), block))
     return table
 

@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
 from dataclasses import asdict, dataclass, field
@@ -131,9 +132,11 @@ def move_aside(run: Path, why: str) -> Path:
     return aside
 
 
-def chain_table(args: Args, record: dict, sha: str = "") -> str:
+def chain_table(args: Args, record: dict, sha: str = "", argv=None) -> str:
     """chain.md: the stages' minutes, then one row per evaluation of the final checkpoint (bytes
-    ``sha``; evaluations of superseded checkpoints stay in chain.json only)."""
+    ``sha``; evaluations of superseded checkpoints stay in chain.json only), then the command:
+    chain.py with ``argv``, the arguments this chain was run with (default: the command line's;
+    a chain run in-process, e.g. by recipes/ablation.py, passes its own)."""
     lines = [f"# Chain `{args.run_name}` on `{args.env_id}`", "", "| stage | minutes |", "|---|---|"]
     lines += [f"| {stage} | {sec / 60:.1f} |" for stage, sec in record["seconds"].items()]
     lines += [f"| **training total** | **{record['training_minutes']:.1f}** |", "",
@@ -147,7 +150,8 @@ def chain_table(args: Args, record: dict, sha: str = "") -> str:
                      f"| {row['episodes']} | {ends.get('failed early', '')} | {ends.get('timed out', '')} |")
     earlier = len(record["evals"]) - len(rows)
     lines += ["", f"({earlier} evaluations of superseded checkpoints: chain.json)"] if earlier else []
-    return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py " + " ".join(sys.argv[1:]) + "`", ""])
+    return "\n".join(lines + ["", "Command: `bash scripts/gm python recipes/chain.py "
+                              + shlex.join(sys.argv[1:] if argv is None else argv) + "`", ""])
 
 
 def eval_summary(env_id: str, record: dict, sha: str, overrides: list) -> dict:
@@ -282,7 +286,7 @@ def main(argv=None):
         write_json(path, record)
         write_json(home / "eval.json", eval_summary(args.env_id, record, sha, on))  # a killed chain keeps what it measured
     write_json(home / "eval.json", eval_summary(args.env_id, record, sha, on))
-    (home / "chain.md").write_text(chain_table(args, record, sha))
+    (home / "chain.md").write_text(chain_table(args, record, sha, argv))
     print((home / "chain.md").read_text())
     return record
 

@@ -145,6 +145,36 @@ def test_write_csv_and_results_block(tmp_path):
         ab.replace_block(f"{ab.END} {ab.BEGIN}", "x")
 
 
+def _record_row(variant, horizon, success, episodes=10, written="2026-01-01", **kw):
+    return dict(dict(budget="smoke", variant=variant, run=variant, task=HB, horizon=horizon, seed=0, success=success,
+                     successes=round(success * episodes), episodes=episodes, wall_min=None, written=written), **kw)
+
+
+def test_results_record_roundtrip_merge_and_errors(tmp_path):
+    path = tmp_path / "rec.csv"
+    assert ab.read_record(path) == []
+    old = [_record_row("full", 2, 0.5), _record_row("full", 5, 0.2), _record_row("full", 2, 0.9, budget="cpu")]
+    ab.write_csv(path, old)
+    assert ab.read_record(path) == old  # typed back: ints, floats, a blank wall time as None
+    merged = ab.merge_record(ab.read_record(path), [_record_row("full", 2, 0.5, written="2026-02-02"),
+                                                   _record_row("full", 5, 0.4, written="2026-02-02"),
+                                                   _record_row("no_memory", 2, 0.1, written="2026-02-02")])
+    assert [(r["budget"], r["variant"], r["horizon"], r["success"], r["written"]) for r in merged] == [
+        ("smoke", "full", 2, 0.5, "2026-01-01"),  # the same result keeps its date
+        ("smoke", "full", 5, 0.4, "2026-02-02"),  # a new result replaces it
+        ("cpu", "full", 2, 0.9, "2026-01-01"),  # another budget's row is untouched
+        ("smoke", "no_memory", 2, 0.1, "2026-02-02")]
+    (tmp_path / "bad.csv").write_text(path.read_text().replace("0.2", "1.5"))
+    with pytest.raises(ValueError, match="line 3: success=1.5"):
+        ab.read_record(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text(path.read_text().replace(",5,0,", ",five,0,"))
+    with pytest.raises(ValueError, match="line 3:.*five"):
+        ab.read_record(tmp_path / "bad.csv")
+    (tmp_path / "bad.csv").write_text(path.read_text().replace("smoke,full,full", "smoke,,full", 1))
+    with pytest.raises(ValueError, match=r"line 2: missing \['variant'\]"):
+        ab.read_record(tmp_path / "bad.csv")
+
+
 # ---- the grid with a fake cell runner -------------------------------------------------------
 class FakeTrainer:
     """Stands in for bc_curriculum.main: writes checkpoint.pt, then eval.json; can be 'killed'."""
@@ -186,7 +216,7 @@ def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
 
     report = FakeTrainer(bc)  # the outputs of what finished, nothing run (the killed cell stays as it is)
     recipe.main(_argv(tmp_path, "--report-only"), train_cell=report)
-    assert report.calls == [] and "Cells finished: 2/6" in (out / "table.md").read_text()
+    assert report.calls == [] and "Cells finished on this machine: 2/6" in (out / "table.md").read_text()
 
     fake2 = FakeTrainer(bc)
     rows = recipe.main(_argv(tmp_path), train_cell=fake2)
@@ -201,10 +231,10 @@ def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
     recipe.main(_argv(tmp_path), train_cell=fake3)
     assert fake3.calls == []  # everything done
     table = (out / "table.md").read_text()
-    assert table.startswith("Budget `smoke`") and "mean nothing" in table and "Cells finished: 6/6" in table
+    assert table.startswith("Budget `smoke`") and "mean nothing" in table and "Cells finished on this machine: 6/6" in table
     assert "HiddenBin k=5" in table and "`fixed_eta`" in table
     csv_lines = (out / "results.csv").read_text().splitlines()
-    assert csv_lines[0].startswith("variant,task,horizon,seed,success") and len(csv_lines) == 1 + 3 * 2 * 2
+    assert csv_lines[0].startswith("budget,variant,run,task,horizon,seed,success") and len(csv_lines) == 1 + 3 * 2 * 2
 
 
 def test_more_horizons_later_reevaluates_and_other_arguments_are_refused(tmp_path):
@@ -282,6 +312,33 @@ def test_write_results_replaces_only_the_block(tmp_path):
     assert (tmp_path / "abl" / "success_by_horizon.png").exists()
 
 
+def test_write_results_keeps_the_record_of_runs_on_another_machine(tmp_path):
+    """A grid on a fresh machine (earlier run folders gone) keeps the recorded rows in the block and the
+    figure, and replaces a recorded row with the result finished here."""
+    recipe = load_recipe()
+    md = tmp_path / "RESULTS.md"
+    md.write_text(f"# R\n\n{ab.BEGIN}\nNot run yet.\n{ab.END}\n")
+    other_seed = [_record_row("token2d", h, 0.3, seed=7) for h in (2, 5)]  # a variant and seed not in this grid
+    stale = _record_row("full", 2, 0.99)  # this grid's own cell: the new result must win
+    ab.write_csv(tmp_path / recipe.RECORD, [*other_seed, stale, _record_row("full", 2, 0.5, budget="cpu")])
+    recipe.main(_argv(tmp_path, "--variants", "full", "--seeds", "0", "--write-results", "--results-md", str(md)),
+                train_cell=FakeTrainer(recipe.load_bc()))
+    record = ab.read_record(tmp_path / recipe.RECORD)
+    smoke = {(r["variant"], r["seed"], r["horizon"]): r["success"] for r in record if r["budget"] == "smoke"}
+    assert smoke == {("token2d", 7, 2): 0.3, ("token2d", 7, 5): 0.3, ("full", 0, 2): 1.0, ("full", 0, 5): 1.0}
+    assert [r["success"] for r in record if r["budget"] == "cpu"] == [0.5]
+    assert all(r["run"] == "full" and r["wall_min"] is not None for r in record if r["variant"] == "full"
+               and r["budget"] == "smoke")
+    text = md.read_text()
+    token_row = next(line for line in text.splitlines() if "(`token2d`)" in line)
+    assert "30.0 (1 seed)" in token_row
+    assert "training seeds [0, 7]" in text and "2 rows of 1 cells (`token2d` HiddenBin s7)" in text
+    assert f"[`{recipe.RECORD}`]({recipe.RECORD})" in text and "99.0" not in text
+    recipe.main(_argv(tmp_path, "--variants", "full", "--seeds", "0", "--report-only", "--write-results",
+                      "--results-md", str(md)), train_cell=FakeTrainer(recipe.load_bc()))
+    assert ab.read_record(tmp_path / recipe.RECORD) == record  # nothing new: the record and its dates stay
+
+
 # ---- the chain budget: cells are recipes/chain.py runs ------------------------------------------
 PB = "GM-PutBack-v1"
 
@@ -325,7 +382,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     assert by["unified", 2]["episodes"] == 50  # chain.py's count of episodes, read as such
     table = (tmp_path / "abl" / "table.md").read_text()
     assert table.startswith("Budget `chain`") and "profile `putback`" in table and "PutBack k=3" in table
-    assert "`unified`" in table and "Cells finished: 3/3 (2 runs, 20.0 min" in table  # chain.json's minutes
+    assert "`unified`" in table and "Cells finished on this machine: 3/3 (2 runs, 20.0 min" in table  # chain.json's minutes
     fake.calls.clear()
     recipe.main(_chain_argv(tmp_path), train_cell=fake)
     assert fake.calls == []  # finished cells are never recomputed

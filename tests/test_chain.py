@@ -35,6 +35,8 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert config["policy"]["pointer_filter"] == 0.0  # and its inference setting did not
     assert (tmp_path / "dagger" / "smoke_dag" / "round_0").is_dir()
     assert "| 2 | off |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+    assert "Command: `bash scripts/gm python recipes/chain.py --run-name smoke --demos 2" in \
+        (tmp_path / "chain" / "smoke" / "chain.md").read_text()  # its own arguments, not pytest's
     summary = json.loads((tmp_path / "chain" / "smoke" / "eval.json").read_text())  # what recipes/ablation.py reads
     assert list(summary) == ["GM-HiddenBin-v1/2"] and summary["GM-HiddenBin-v1/2"]["episodes"] == 1
     assert summary["GM-HiddenBin-v1/2"]["success_rate"] == record["evals"][0]["success_rate"]  # memory on
@@ -60,6 +62,17 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert [e["overrides"] for e in tuned["evals"][4:]] == [[f, t], [f, t, "policy.memory=False"]]
     assert f"eval 2 memory off {f} {t} x1" in tuned["seconds"]
     assert f"| 2 | off | `{f}` `{t}` |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
+
+
+def test_chain_table_names_the_chains_own_arguments():
+    """A chain run in-process (recipes/ablation.py's cells) records its arguments, not the caller's."""
+    import chain
+
+    argv = ["--run-name", "x y", "--env-id", "GM-PutBack-v1"]
+    record = {"seconds": {"2 behaviour cloning": 60.0}, "training_minutes": 1.0, "evals": []}
+    table = chain.chain_table(chain.parse_args(argv), record, argv=argv)
+    assert table.endswith("Command: `bash scripts/gm python recipes/chain.py --run-name 'x y' --env-id GM-PutBack-v1`\n")
+    assert "| 2 behaviour cloning | 1.0 |" in table
 
 
 def test_a_run_from_other_inputs_is_moved_aside_and_one_from_the_same_is_kept(tmp_path):
