@@ -330,7 +330,7 @@ def budget_line(args: Args, grid: list[dict], bc=None, carried=(), tasks=None) -
     (runs on another machine). ``tasks``: the table's tasks (default: the grid's)."""
     bc = bc or load_bc()
     done = sum(ab.cell_done(c["run_dir"], c["keys"]) for c in grid)
-    runs = {c["run_dir"] for c in grid}
+    runs = {c["run_dir"] for c in grid if Path(c["run_dir"]).exists()}  # the grid's runs started on this machine
     wall = sum(run_wall_min(r) or 0.0 for r in runs)
     warning = " — **a smoke budget: these numbers mean nothing, it only exercises the pipeline**" \
         if args.budget == "smoke" else ""
