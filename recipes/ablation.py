@@ -341,7 +341,7 @@ def budget_line(args: Args, grid: list[dict], bc=None, carried=(), tasks=None) -
     if carried:
         cells = sorted({(r["variant"], r["task"], int(r["seed"])) for r in carried})
         names = ", ".join(f"`{v}` {ab._short(t)} s{s}" for v, t, s in cells)
-        tail += (f" Kept from the record `{RECORD}` (runs on earlier machines): {len(carried)} rows of "
+        tail += (f" Kept from the record `{RECORD}` (cells outside this grid, or run on another machine): {len(carried)} rows of "
                  f"{len(cells)} cells ({names}).")
     if args.budget in CHAIN_BUDGETS:
         return chain_budget_line(args, grid, tasks) + " " + tail
