@@ -293,7 +293,8 @@ def read_record(path) -> list[dict]:
     return rows
 
 
-def _record_key(r: dict) -> tuple:
+def record_key(r: dict) -> tuple:
+    """What identifies a record row: budget, variant, task, horizon, seed."""
     return r["budget"], r["variant"], r["task"], int(r["horizon"]), int(r["seed"])
 
 
@@ -303,10 +304,10 @@ def merge_record(record: list[dict], results: list[dict]) -> list[dict]:
     rows this machine has no result for are kept (their runs were on another machine); a result equal
     to its recorded row (success and episodes) keeps the row's ``written`` date. Order: the record's
     rows first (replaced in place), then new ones."""
-    new = {_record_key(r): r for r in results}
+    new = {record_key(r): r for r in results}
 
     def updated(old: dict) -> dict:
-        r = new.pop(_record_key(old), None)
+        r = new.pop(record_key(old), None)
         if r is None:
             return old
         same = math.isclose(float(r["success"]), float(old["success"])) and int(r["episodes"]) == int(old["episodes"])

@@ -387,8 +387,8 @@ def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None =
     if args.write_results:
         record = ab.merge_record(ab.read_record(record_path), local)
         results = [r for r in record if r["budget"] == args.budget]
-        here = {(r["variant"], r["task"], r["horizon"], r["seed"]) for r in local}
-        carried = [r for r in results if (r["variant"], r["task"], r["horizon"], r["seed"]) not in here]
+        here = {ab.record_key(r) for r in local}
+        carried = [r for r in results if ab.record_key(r) not in here]
     out = Path(args.out)
     rows = ab.summarise(results)
     tasks = list(dict.fromkeys([*(c["task"] for c in grid), *(r["task"] for r in results)]))
@@ -404,8 +404,8 @@ def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None =
     out.mkdir(parents=True, exist_ok=True)
     figure = None
     if local:
-        runs = {c["run_variant"]: c["run_dir"] for c in grid}
-        ab.write_csv(out / "results.csv", [{**r, "run_dir": runs[r["run"]]} for r in local])
+        runs = {(c["run_variant"], c["task"], c["seed"]): c["run_dir"] for c in grid}
+        ab.write_csv(out / "results.csv", [{**r, "run_dir": runs[r["run"], r["task"], r["seed"]]} for r in local])
         ab.write_csv(out / "summary.csv", ab.summarise(local))
     if results:
         labels, same = ab.row_labels(), {}  # one line for variants that share one run on every task

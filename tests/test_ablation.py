@@ -235,6 +235,9 @@ def test_killed_grid_resumes_without_recomputing_finished_cells(tmp_path):
     assert "HiddenBin k=5" in table and "`fixed_eta`" in table
     csv_lines = (out / "results.csv").read_text().splitlines()
     assert csv_lines[0].startswith("budget,variant,run,task,horizon,seed,success") and len(csv_lines) == 1 + 3 * 2 * 2
+    import csv
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert all(Path(r["run_dir"]).name == ab.cell_run_name(r["run"], r["task"], int(r["seed"])) for r in rows)
 
 
 def test_more_horizons_later_reevaluates_and_other_arguments_are_refused(tmp_path):
