@@ -52,17 +52,40 @@ class Killer(threading.Thread):
             time.sleep(0.02)
 
 
-def writing_an_episode(root):
-    """``ready`` for ``Killer``: the worker is writing an episode (its ``.tmp-<index>-<pid>-*`` dir exists),
-    so it is mid-run with at least that index still to report."""
-    return lambda pid: any((root / "episodes").glob(f".tmp-*-{pid}-*"))
+def stalled_writing(root):
+    """``ready`` for ``Killer``: the worker stalls mid-write (``StallWritingAt``: its
+    ``.tmp-<index>-<pid>-stalled`` dir exists), so it is mid-run with at least that index still to report."""
+    return lambda pid: any((root / "episodes").glob(f".tmp-*-{pid}-stalled"))
+
+
+class StallWritingAt:
+    """Policy factory whose worker, once per collection, stalls in the state a kill mid-write leaves:
+    at seed index ``index`` it makes its ``.tmp-<index>-<pid>-*`` dir and sleeps until killed.
+
+    A real 3-step episode without cameras is written in a few milliseconds, too short a window for a
+    polling killer to hit reliably (CI missed it once on a fast machine), so the killer waits for
+    this stall instead (``stalled_writing``); the ``marker`` file keeps the restarted worker from stalling again at the same index.
+    """
+
+    def __init__(self, root, index, seed=0):
+        self.root, self.index, self.seed = root, index, seed + index
+        self.marker = root.parent / "stalled-once"
+
+    def __call__(self, env, seed):
+        if seed == self.seed and not self.marker.exists():
+            self.marker.write_text(str(os.getpid()))
+            tmp = demos.episodes_dir(self.root) / f".tmp-{demos.episode_name(self.index)}-{os.getpid()}-stalled"
+            tmp.mkdir(parents=True)
+            (tmp / "strings.json").write_text("{")  # half-written
+            time.sleep(120)  # the killer's poll finds it within ~0.1 s
+        return random_policy(env, seed)
 
 
 def test_killed_demo_worker_is_restarted_and_collection_completes(tmp_path, caplog):
     root = tmp_path / "ds"
-    killer = Killer(writing_an_episode(root))
+    killer = Killer(stalled_writing(root))
     killer.start()
-    summary = collect_demos(root, "PickCube-v1", 12, workers=2, policy_factory=random_policy, **CHEAP)
+    summary = collect_demos(root, "PickCube-v1", 12, workers=2, policy_factory=StallWritingAt(root, 5), **CHEAP)
     killer.join(timeout=1)
     assert killer.victim is not None, "no worker was killed"
     assert not psutil.pid_exists(killer.victim) or psutil.Process(killer.victim).status() == psutil.STATUS_ZOMBIE
