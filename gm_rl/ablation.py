@@ -194,7 +194,9 @@ def markdown_table(rows: list[dict], *, columns=None, budget: str | None = None,
     columns = task / horizon, cells "mean ± std" success in % over seeds (a single seed: the value
     and "(1 seed)"), "–" where no result exists yet, "failed" for cells in ``failed``
     ((variant, task) pairs); the Δ column is the mean over columns of the difference to
-    ``no_memory`` in points (as the paper's Δ), where both have every column.
+    ``no_memory`` in points (as the paper's Δ), where both have every column. With several tasks
+    each task also gets its own Δ (over its horizons), so a variant run on one task only still
+    shows its memory benefit there.
 
     ``columns``: [(task, horizon), ...] (default: those in ``rows``, sorted by task then horizon);
     ``budget``: a line printed above the table (what the numbers were trained and evaluated with);
@@ -215,18 +217,26 @@ def markdown_table(rows: list[dict], *, columns=None, budget: str | None = None,
             return f"{100 * r['mean']:.1f} (1 seed)"
         return f"{100 * r['mean']:.1f} ± {100 * r['std']:.1f}"
 
-    def delta(variant):
+    def delta(variant, cols):
         if variant == "no_memory":
             return "–"
-        pairs = [(by.get((variant, t, h)), by.get(("no_memory", t, h))) for t, h in columns]
+        pairs = [(by.get((variant, t, h)), by.get(("no_memory", t, h))) for t, h in cols]
         if not pairs or any(a is None or b is None for a, b in pairs):
             return "–"
         d = 100 * sum(a["mean"] - b["mean"] for a, b in pairs) / len(pairs)
         return f"{d:+.1f}"
 
-    header = ["configuration", *[f"{_short(t)} k={h}" for t, h in columns], "Δ"]
+    tasks = list(dict.fromkeys(t for t, _ in columns))
+    deltas = [[c for c in columns if c[0] == t] for t in tasks] if len(tasks) > 1 else []
+    deltas.append(columns)
+
+    def values(v):
+        return [*(cell(v, t, h) for t, h in columns), *(delta(v, cols) for cols in deltas)]
+
+    header = ["configuration", *[f"{_short(t)} k={h}" for t, h in columns],
+              *[f"Δ {_short(t)}" for t in tasks if len(tasks) > 1], "Δ"]
     lines = [f"| {' | '.join(header)} |", "|" + "---|" * len(header)]
-    empty = [""] * (len(columns) + 1)
+    empty = [""] * (len(header) - 1)
     groups = []  # the layout's groups that show something beyond the reference row
     for title, entries in LAYOUT:
         entries = [(v, label) for v, label in entries if v in present]
@@ -240,10 +250,10 @@ def markdown_table(rows: list[dict], *, columns=None, budget: str | None = None,
             lines.append(f"| *{title}* | {' | '.join(empty)} |")
         for v, label in entries:
             name = f"{'&nbsp;&nbsp;' if title else ''}{label} (`{v}`)"
-            lines.append(f"| {name} | {' | '.join(cell(v, t, h) for t, h in columns)} | {delta(v)} |")
+            lines.append(f"| {name} | {' | '.join(values(v))} |")
     for v in present:  # variants outside the paper's layout
         if v not in laid_out:
-            lines.append(f"| `{v}` | {' | '.join(cell(v, t, h) for t, h in columns)} | {delta(v)} |")
+            lines.append(f"| `{v}` | {' | '.join(values(v))} |")
     table = "\n".join(lines)
     return f"{budget}\n\n{table}\n" if budget else table + "\n"
 

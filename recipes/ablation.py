@@ -336,8 +336,8 @@ def budget_line(args: Args, grid: list[dict], bc=None, carried=(), tasks=None) -
         if args.budget == "smoke" else ""
     seeds = sorted({c["seed"] for c in grid} | {int(r["seed"]) for r in carried})
     tail = (f"mean ± std (population) over training seeds {seeds}; success in %; Δ = mean difference to `no_memory` "
-            f"in points. Cells finished on this machine: {done}/{len(grid)} ({len(runs)} runs, {wall:.1f} min of "
-            "cell wall time).")
+            f"in points (Δ <task>: over that task's horizons). Cells finished on this machine: {done}/{len(grid)} "
+            f"({len(runs)} runs, {wall:.1f} min of cell wall time).")
     if carried:
         cells = sorted({(r["variant"], r["task"], int(r["seed"])) for r in carried})
         names = ", ".join(f"`{v}` {ab._short(t)} s{s}" for v, t, s in cells)

@@ -132,6 +132,23 @@ def test_markdown_table_paper_format():
     assert "`full`" in only_full  # the reference row alone still shows
 
 
+def test_markdown_table_per_task_delta_with_several_tasks():
+    """Two tasks: each gets its own Δ column beside the overall one, so a variant run on one task only
+    (``fixed_eta`` below) still shows its benefit there while its overall Δ stays "–"."""
+    rows = _rows() + [{**r, "task": "GM-PutBack-v1", "success": r["success"] / 2}
+                      for r in _rows() if r["variant"] != "fixed_eta"]
+    lines = ab.markdown_table(ab.summarise(rows)).splitlines()
+    assert lines[0] == ("| configuration | HiddenBin k=2 | HiddenBin k=5 | PutBack k=2 | PutBack k=5 "
+                        "| Δ HiddenBin | Δ PutBack | Δ |")
+    assert lines[1].count("---|") == 8
+    full = next(l for l in lines if "`full`" in l)
+    assert full.endswith("| +40.0 | +20.0 | +30.0 |")
+    fixed = next(l for l in lines if "`fixed_eta`" in l)
+    assert fixed.endswith("| – | – | +20.0 | – | – |")
+    title = next(l for l in lines if l.startswith("| *"))
+    assert title.count("|") == lines[0].count("|")  # the group title row spans every column
+
+
 def test_write_csv_and_results_block(tmp_path):
     ab.write_csv(tmp_path / "r.csv", [dict(a=1, b=2), dict(a=3, c=4)])
     assert (tmp_path / "r.csv").read_text().splitlines() == ["a,b,c", "1,2,", "3,,4"]
