@@ -318,13 +318,27 @@ def behaviour_figures(episodes: list, body_names, *, out: str, prefix: str, titl
     return result
 
 
+def success_by_horizon_styles(rows: list, labels: dict | None = None) -> dict:
+    """Each variant's line in ``plot_success_by_horizon``: ``{variant: (colour, legend text)}``, the
+    same on every panel (a task's rows may list the variants in another order, or lack some). The
+    legend gives the variant's seeds: "(2 seeds)", or "(1-2 seeds)" where tasks differ."""
+    out = {}
+    for i, variant in enumerate(dict.fromkeys(r["variant"] for r in rows)):
+        seeds = sorted({int(r.get("seeds", 1)) for r in rows if r["variant"] == variant})
+        count = str(seeds[0]) if len(seeds) == 1 else f"{seeds[0]}-{seeds[-1]}"
+        name = (labels or {}).get(variant, variant)
+        out[variant] = (f"C{i % 10}", f"{name} ({count} seed{'s' * (seeds[-1] > 1)})")
+    return out
+
+
 def plot_success_by_horizon(rows: list, path: str, *, labels: dict | None = None, title: str = "") -> str:
     """Success rate against the number of sub-tasks: one panel per task, one line per variant.
 
     ``rows``: ``gm_rl.ablation.summarise`` rows (variant, task, horizon, mean 0..1, episodes,
     successes; pooled over seeds); ``labels``: variant -> legend text (default: the name). Bars are
     the 95% Wilson interval of the pooled episodes, so a single seed still shows how far 50
-    episodes can be trusted. Returns ``path``."""
+    episodes can be trusted. A variant keeps its colour on every panel and has one legend entry
+    (``success_by_horizon_styles``). Returns ``path``."""
     import matplotlib.pyplot as plt
 
     from gm_rl.ablation import wilson_interval
@@ -332,28 +346,30 @@ def plot_success_by_horizon(rows: list, path: str, *, labels: dict | None = None
     if not rows:
         raise ValueError("plot_success_by_horizon: no rows (expected gm_rl.ablation.summarise rows)")
     tasks = list(dict.fromkeys(r["task"] for r in rows))
+    styles = success_by_horizon_styles(rows, labels)
     fig, axes = plt.subplots(1, len(tasks), figsize=(4.2 * len(tasks) + 0.8, 3.6), squeeze=False, sharey=True)
+    handles = {}
     for ax, task in zip(axes[0], tasks):
-        for i, variant in enumerate(dict.fromkeys(r["variant"] for r in rows if r["task"] == task)):
+        for i, (variant, (colour, label)) in enumerate(styles.items()):
             rs = sorted((r for r in rows if r["task"] == task and r["variant"] == variant), key=lambda r: r["horizon"])
+            if not rs:
+                continue
             ks = np.array([int(r["horizon"]) for r in rs])
             mean = np.array([100 * r["mean"] for r in rs])
             lo, hi = np.array([[100 * b for b in wilson_interval(int(r["successes"]), int(r["episodes"]))]
                                for r in rs]).T
-            seeds = max(int(r.get("seeds", 1)) for r in rs)
-            name = (labels or {}).get(variant, variant)
-            ax.errorbar(ks + 0.04 * (i - 1), mean, yerr=[mean - lo, hi - mean], marker="o", capsize=3,
-                        label=f"{name} ({seeds} seed{'s' * (seeds > 1)})")
+            handles[variant] = ax.errorbar(ks + 0.04 * (i - 1), mean, yerr=[mean - lo, hi - mean], marker="o",
+                                           capsize=3, color=colour, label=label)
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("sub-tasks per episode")
         ax.set_xticks(sorted({int(r["horizon"]) for r in rows if r["task"] == task}))
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
     axes[0][0].set_ylabel("success (%), bars: 95% Wilson interval")
-    handles, names = axes[0][-1].get_legend_handles_labels()
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.legend(handles, names, fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False)
+    fig.legend([handles[v] for v in styles if v in handles], [styles[v][1] for v in styles if v in handles],
+               fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False)
     fig.savefig(path, dpi=110, bbox_inches="tight")  # (the legend sits under the panels, clear of the lines)
     plt.close(fig)
     return path

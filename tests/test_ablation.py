@@ -103,6 +103,19 @@ def test_success_by_horizon_plot(tmp_path):
         plot_success_by_horizon([], str(tmp_path / "e.png"))
 
 
+def test_success_by_horizon_styles_one_colour_and_legend_entry_per_variant():
+    """A task listing the variants in another order (or lacking one) keeps each variant's colour;
+    the legend names the seed range where tasks differ (the figure once swapped colours between panels)."""
+    from gm_rl.plots import success_by_horizon_styles
+
+    rows = [dict(variant="no_memory", task="GM-PutBack-v1", seeds=1), dict(variant="full", task="GM-PutBack-v1", seeds=2),
+            dict(variant="unified", task="GM-PutBack-v1", seeds=2), dict(variant="full", task=HB, seeds=1),
+            dict(variant="no_memory", task=HB, seeds=1)]
+    styles = success_by_horizon_styles(rows, labels={"full": "full model"})
+    assert styles == {"no_memory": ("C0", "no_memory (1 seed)"), "full": ("C1", "full model (1-2 seeds)"),
+                      "unified": ("C2", "unified (2 seeds)")}
+
+
 def test_markdown_table_paper_format():
     rows = ab.summarise(_rows())
     table = ab.markdown_table(rows, budget="Budget `cpu`: ...")
