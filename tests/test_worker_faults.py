@@ -64,7 +64,8 @@ class StallWritingAt:
 
     A real 3-step episode without cameras is written in a few milliseconds, too short a window for a
     polling killer to hit reliably (CI missed it once on a fast machine), so the killer waits for
-    this stall instead (``stalled_writing``); the ``marker`` file keeps the restarted worker from stalling again at the same index.
+    this stall instead (``stalled_writing``); the ``marker`` file keeps the restarted worker from
+    stalling again at the same index.
     """
 
     def __init__(self, root, index, seed=0):
