@@ -368,8 +368,8 @@ def plot_success_by_horizon(rows: list, path: str, *, labels: dict | None = None
     axes[0][0].set_ylabel("success (%), bars: 95% Wilson interval")
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    fig.legend([handles[v] for v in styles if v in handles], [styles[v][1] for v in styles if v in handles],
-               fontsize=7, loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False)
+    fig.legend([handles[v] for v in styles], [label for _, label in styles.values()], fontsize=7, loc="upper center",
+               bbox_to_anchor=(0.5, 0.0), ncol=2, frameon=False)
     fig.savefig(path, dpi=110, bbox_inches="tight")  # (the legend sits under the panels, clear of the lines)
     plt.close(fig)
     return path
