@@ -10,6 +10,12 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
 (3) ``--dagger-rounds`` DAgger rounds on it (``recipes/dagger.py``, runs ``<run-name>_dag_r<i>``):
     rollouts at ``--dagger-subtasks`` relabelled by the expert, then ``--dagger-iterations`` single
     steps on the demonstrations plus every round;
+(3b) with a learned write (``memory.write_rule=learned``, not the profiles' geometric one), the write
+    stream's ``writer.`` parameters fitted alone on ``--write-demos`` demonstrations in
+    ``--write-iterations`` sequence passes with the memory losses only (``recipes/memory_fit.py``,
+    run ``<run-name>_write``; session 15's ``hb_s15_writer``: behaviour cloning's single steps read an
+    empty memory, so nothing else trains the writer, and fitting the shared tokenizer or UMA with
+    it broke the read stream);
 (4) the memory cue's gate, fitted alone in ``--cue-iterations`` sequence passes with the memory
     threaded through whole episodes (run ``<run-name>_cue``; session 17: the gate is trained only
     by the goal's loss in sequence mode);
@@ -70,6 +76,8 @@ class Args:
     dagger_iterations: int = 800  # single steps per round, on the demonstrations plus every round
     dagger_lr: float = 3e-4
     dagger_workers: int = 2  # rollouts in parallel worker processes
+    write_iterations: int = 100  # sequence passes fitting the learned write's writer alone (a geometric write: none)
+    write_demos: int = 48  # its demonstrations (seed indices 0..N-1)
     cue_iterations: int = 20  # sequence passes fitting the memory cue's gate alone (0: skip)
     colour_iterations: int = 400  # single steps fitting the object pointer's colour match alone (0: skip)
     eval_episodes: int = 100  # per sub-task count (0: no evaluation)
@@ -99,6 +107,16 @@ def parse_args(argv=None) -> Args:
         else:
             p.add_argument(flag, type=type(value), default=value)
     return Args(**vars(p.parse_args(argv)))
+
+
+# stage 3b's losses beyond memory_fit's own L_insert: the existence BCE (session 15's hb_s15_writer)
+WRITE_FIT = ["policy.lambda_exist=1.0"]
+
+
+def fits_write(config) -> bool:
+    """Whether ``config``'s policy has a learned write for stage 3b to fit: a Gaussian memory that is
+    written (``policy.memory``) by the learned write stream, not the profiles' geometric rule."""
+    return bool(config.policy.memory) and config.policy.memory_type == "gaussian" and config.memory.write_rule == "learned"
 
 
 def write_json(path: Path, obj) -> None:
@@ -171,6 +189,7 @@ def main(argv=None):
     import bc_curriculum
     import dagger
     import evaluate
+    import memory_fit
     from gm_rl.checkpoint import sha256_file
     from gm_rl.data import collect_demos
     from gm_rl.profiles import profile_inference, profile_overrides
@@ -190,10 +209,20 @@ def main(argv=None):
         write_json(path, record)
         return result
 
+    def started_from(name: str, stage: str, key: str, start: str) -> None:
+        """Match training run ``name`` to the bytes (sha256 ``start``) of the checkpoint it starts from,
+        recorded under ``key``: an earlier stage refitted at the same path moves it aside. Recorded
+        before the run starts, so a killed run resumes only from these bytes."""
+        if record.get(key) not in (None, start) and (run / name).exists():
+            move_aside(run / name, "started from another checkpoint at the same path (its sha256 changed)")
+            record["seconds"].pop(stage, None)
+        record[key] = start
+        write_json(path, record)
+
     # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
+    sets = [x for o in args.overrides for x in ("--set", o)]
     model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
-             "--cache-dir", args.cache_dir,
-             *[x for o in args.overrides for x in ("--set", o)]]
+             "--cache-dir", args.cache_dir, *sets]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
             "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]
     run = Path(args.out)
@@ -235,11 +264,27 @@ def main(argv=None):
     else:
         rounds = ""
 
+    # ---- 3b. a learned write's writer, on the memory losses alone ---------------------------
+    cue = f"{args.run_name}_cue"
+    if args.write_iterations > 0 and fits_write(bc_curriculum.recipe_config(bc_curriculum.parse_args(["--profile", args.profile, *sets]))):
+        write = f"{args.run_name}_write"
+        if superseded(run / write, dict(init_from=policy)):
+            record["seconds"].pop("3b write stream", None)
+        if not dagger.run_finished(run / write, args.write_iterations):
+            timed("3b write stream", lambda: memory_fit.main([
+                "--run-name", write, "--env-id", args.env_id, "--demo-dir", str(root), "--demos", str(args.write_demos),
+                "--demo-subtasks", args.demo_subtasks, "--demo-workers", str(args.demo_workers),
+                "--cameras", layout.cameras, "--image-size", str(layout.image_size),
+                "--iterations", str(args.write_iterations), "--ckpt-every", "10", "--init-from", policy,
+                "--train-only", "writer.", "--seed", str(args.seed), "--out", args.out, "--cache-dir", args.cache_dir,
+                *[x for o in [*profile_overrides(args.profile), *WRITE_FIT, *args.overrides] for x in ("--set", o)]]))
+        policy = str(run / write / "checkpoint.pt")
+
     # ---- 4. the memory cue's gate, in sequence mode ---------------------------------------
     if args.cue_iterations > 0:
-        cue = f"{args.run_name}_cue"
         if superseded(run / cue, dict(init_from=policy, extra_data=rounds)):
             record["seconds"].pop("4 memory cue", None)
+        started_from(cue, "4 memory cue", "cue_from", sha256_file(policy))  # a refitted write keeps its path
         if not dagger.run_finished(run / cue, args.cue_iterations):
             timed("4 memory cue", lambda: bc_curriculum.main([
                 "--run-name", cue, *data, "--init-from", policy, "--extra-data", rounds, "--pretrain-iterations", "0",
@@ -249,14 +294,9 @@ def main(argv=None):
 
     # ---- 5. the object pointer's colour match, on single steps --------------------------------
     if args.colour_iterations > 0:
-        colour, start = f"{args.run_name}_colour", sha256_file(policy)
-        # a refitted cue keeps its path: the run is matched to the bytes it started from
-        if record.get("colour_from") not in (None, start) and (run / colour).exists():
-            move_aside(run / colour, "started from another memory-cue checkpoint (its sha256 changed)")
-            record["seconds"].pop("5 object colour", None)
+        colour = f"{args.run_name}_colour"
+        started_from(colour, "5 object colour", "colour_from", sha256_file(policy))  # a refitted cue keeps its path
         if not dagger.run_finished(run / colour, args.colour_iterations):
-            record["colour_from"] = start  # (kept before the run starts: a killed run resumes only from these bytes)
-            write_json(path, record)
             timed("5 object colour", lambda: bc_curriculum.main([
                 "--run-name", colour, *data, "--init-from", policy, "--extra-data", rounds,
                 "--pretrain-iterations", str(args.colour_iterations), "--iterations", "0", "--lr", "2e-3",

@@ -74,6 +74,8 @@ def parse_args(argv=None):
                    help="comma-separated parameter-name parts: train only the write-stream parameters whose name "
                         "contains one (default: all of them)")
     p.add_argument("--out", default="runs/memory_fit")
+    p.add_argument("--cache-dir", default="", help="keep the cached encoder outputs on disk there, reused while nothing "
+                   "they depend on changes (gm_rl.data.episode_cache; default: recompute)")
     return p.parse_args(argv)
 
 
@@ -158,11 +160,13 @@ def main(argv=None):
     if args.init_from and not os.path.exists(run / "checkpoint.pt"):
         kept = load_initial_weights(policy, args.init_from, name_parts(args.keep_init))
         print(f"weights from {args.init_from} ({kept} entries kept their initialisation)")
-    train = cache_dataset(dataset, policy, [i for i in range(len(dataset)) if dataset.metas[i]["seed"] < args.demos])
+    cache_dir = args.cache_dir or None
+    train = cache_dataset(dataset, policy, [i for i in range(len(dataset)) if dataset.metas[i]["seed"] < args.demos],
+                          cache_dir=cache_dir)
     val = []
     if args.val_dir:
         val_set = DemoDataset(args.val_dir)
-        val = cache_dataset(val_set, policy, range(min(args.val_episodes, len(val_set))))
+        val = cache_dataset(val_set, policy, range(min(args.val_episodes, len(val_set))), cache_dir=cache_dir)
     params = memory_parameters(policy, name_parts(args.train_only))
     optimizer = torch.optim.AdamW(params, lr=args.lr, weight_decay=1e-4)
     trainer = SequenceBC(policy, optimizer, tbptt=args.tbptt, memory_only=True)

@@ -64,6 +64,39 @@ def test_chain_runs_every_stage_then_a_rerun_skips_them(tmp_path):
     assert f"| 2 | off | `{f}` `{t}` |" in (tmp_path / "chain" / "smoke" / "chain.md").read_text()
 
 
+@pytest.mark.slow
+def test_a_learned_write_gets_its_writer_fitted_alone_before_the_cue(tmp_path):
+    """Stage 3b runs only for a learned write (the profile's geometric write has none: the test above)."""
+    import chain
+    import torch
+
+    argv = ["--run-name", "lw", "--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--bc-iterations", "2",
+            "--dagger-rounds", "0", "--write-iterations", "2", "--write-demos", "1", "--cue-iterations", "1",
+            "--colour-iterations", "0", "--eval-episodes", "0", "--set", "memory.write_rule=learned",
+            "--demo-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain"),
+            "--cache-dir", str(tmp_path / "cache")]
+    record = chain.main(argv)
+    assert list(record["seconds"]) == ["1 demonstrations", "2 behaviour cloning", "3b write stream", "4 memory cue"]
+    write = json.loads((tmp_path / "runs" / "lw_write" / "config.json").read_text())
+    assert write["args"]["train_only"] == "writer." and write["args"]["init_from"].endswith("lw_bc/checkpoint.pt")
+    assert write["config"]["memory"]["write_rule"] == "learned" and write["config"]["policy"]["lambda_exist"] == 1.0
+    assert write["config"]["policy"]["prior_form"] == "primitives"  # the profile reached it as --set overrides
+    cue = json.loads((tmp_path / "runs" / "lw_cue" / "config.json").read_text())["args"]
+    assert cue["init_from"].endswith("lw_write/checkpoint.pt")
+    fitted = torch.load(tmp_path / "runs" / "lw_write" / "checkpoint.pt", weights_only=False)["policy"]
+    bc = torch.load(tmp_path / "runs" / "lw_bc" / "checkpoint.pt", weights_only=False)["policy"]
+    moved = {k.split(".")[2] for k in bc if not torch.equal(bc[k], fitted[k])}
+    assert moved == {"writer"}  # the read stream (tokenizer, UMA) is the behaviour-cloned one
+
+    again = chain.main(argv)  # finished: nothing is fitted again
+    assert again["seconds"]["3b write stream"] == record["seconds"]["3b write stream"]
+    assert not (tmp_path / "runs" / "lw_cue.superseded-0").exists()
+
+    chain.main([*argv, "--write-iterations", "3"])  # the fit continues at its path: the cue on it is refitted
+    assert len((tmp_path / "runs" / "lw_write" / "metrics.csv").read_text().strip().splitlines()) == 4
+    assert (tmp_path / "runs" / "lw_cue.superseded-0").is_dir() and (tmp_path / "runs" / "lw_cue" / "checkpoint.pt").exists()
+
+
 def test_chain_table_names_the_chains_own_arguments():
     """A chain run in-process (recipes/ablation.py's cells) records its arguments, not the caller's."""
     import chain
