@@ -21,22 +21,25 @@ from pathlib import Path
 CAPACITIES = (128, 256, 512, 1024, 2048)
 DEFAULT_CAPACITY = 1024
 
+LEARNED = ["--set", "memory.write_rule=learned"]
 VARIANTS: dict[str, list[str]] = {
     "no_memory": ["--set", "policy.memory=False"],
     "token2d": ["--set", "policy.memory_type=token2d"],
     "token2d_merge": ["--set", "policy.memory_type=token2d", "--set", "memory.token_consolidation=merge"],
-    # the "Passive -> active" rows are a cumulative ladder: soft existence is off until its own row
-    "fixed_eta": ["--set", "memory.fixed_eta=0.3", "--set", "memory.soft_existence=False"],
-    "learned_eta": ["--set", "memory.eta_mode=evidence", "--set", "memory.soft_existence=False"],
-    "mlp_eta": ["--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=False"],
-    "soft_existence": ["--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=True",
+    # the "Passive -> active" rows are a cumulative ladder of the learned write's gate: soft existence is
+    # off until its own row. The learned write is the config's default and named anyway, so that a budget
+    # whose profile writes geometrically (``chain``) runs the ladder on it; its top there is ``learned_write``
+    "fixed_eta": [*LEARNED, "--set", "memory.fixed_eta=0.3", "--set", "memory.soft_existence=False"],
+    "learned_eta": [*LEARNED, "--set", "memory.eta_mode=evidence", "--set", "memory.soft_existence=False"],
+    "mlp_eta": [*LEARNED, "--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=False"],
+    "soft_existence": [*LEARNED, "--set", "memory.eta_mode=mlp", "--set", "memory.soft_existence=True",
                        "--set", "memory.visibility_aware=False"],
     "full": [],
     "decoupled": ["--set", "uma.readout=decoupled"],
     # the same as ``full`` on the default config (so they share its run there); the contrasts of the
     # ``chain`` budget, whose ``full`` is a measured profile with the decoupled readout and the geometric write
     "unified": ["--set", "uma.readout=unified"],
-    "learned_write": ["--set", "memory.write_rule=learned"],
+    "learned_write": LEARNED,
     "two_view": ["--cameras", "two_view"],
     **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
 }
@@ -52,6 +55,7 @@ LAYOUT: list[tuple[str | None, list[tuple[str, str]]]] = [
         ("learned_eta", "+ learned η (active update gate)"),
         ("mlp_eta", "+ MLP-modulated η (full active gate)"),
         ("soft_existence", "+ soft existence management"),
+        ("learned_write", "+ visibility-aware existence (the paper's learned write)"),
         ("full", "+ visibility-aware existence (full, default)"),
     ]),
     ("Unified vs decoupled read/write", [("decoupled", "decoupled (separate match + readout)"),

@@ -424,7 +424,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
 @pytest.mark.parametrize("variant, match", [
     ("token2d", "memory_type='gaussian'"),  # the profile's pointer prior has no 2D-token form
     ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
-    ("fixed_eta", "does not use"),  # a gate the geometric write never reads: the same policy again
+    ("fixed_eta", "geometric"),  # so is every rung of the eta ladder, which names the learned write
     ("two_view", "--cameras"),  # chain.py takes only --set overrides
 ])
 def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, variant, match):
@@ -432,6 +432,21 @@ def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, v
     fake = FakeChain(recipe.load_chain())
     with pytest.raises(SystemExit, match=match):
         recipe.main(_chain_argv(tmp_path, "--variants", f"full,{variant}"), train_cell=fake)
+    assert fake.calls == []
+
+
+def test_chain_budget_runs_the_eta_ladder_on_the_learned_write_and_refuses_a_gate_the_geometric_one_ignores(tmp_path):
+    recipe = load_recipe()
+    fake = FakeChain(recipe.load_chain())
+    argv = _chain_argv(tmp_path, "--variants", "fixed_eta,learned_write", "--tasks", HB)
+    recipe.main(argv, train_cell=fake)
+    by = {a.run_name.split(ab.SEP)[0]: a for a in fake.calls}
+    assert by["fixed_eta"].overrides == ["memory.write_rule=learned", "memory.fixed_eta=0.3", "memory.soft_existence=False"]
+    assert by["learned_write"].overrides == ["memory.write_rule=learned"] and by["fixed_eta"].profile == "hiddenbin"
+    fake.calls.clear()
+    with pytest.raises(SystemExit, match="does not use"):  # a gate passed through to the profile's geometric write
+        recipe.main(_chain_argv(tmp_path, "--variants", "full", "--tasks", HB, "--set", "memory.fixed_eta=0.3"),
+                    train_cell=fake)
     assert fake.calls == []
 
 
