@@ -22,10 +22,14 @@ CAPACITIES = (128, 256, 512, 1024, 2048)
 DEFAULT_CAPACITY = 1024
 
 LEARNED = ["--set", "memory.write_rule=learned"]
+TOKEN2D = ["--set", "policy.memory_type=token2d", "--set", "policy.pointer_goal_memory=False",
+           "--set", "policy.lambda_goal_memory_colour=0.0"]
 VARIANTS: dict[str, list[str]] = {
     "no_memory": ["--set", "policy.memory=False"],
-    "token2d": ["--set", "policy.memory_type=token2d"],
-    "token2d_merge": ["--set", "policy.memory_type=token2d", "--set", "memory.token_consolidation=merge"],
+    # the 2D token bank in place of the Gaussian memory; the pointer's cues that read the 3D memory
+    # itself are off (their defaults, named so that a profile that sets them, ``chain``'s, drops them)
+    "token2d": TOKEN2D,
+    "token2d_merge": [*TOKEN2D, "--set", "memory.token_consolidation=merge"],
     # the "Passive -> active" rows are a cumulative ladder of the learned write's gate: soft existence is
     # off until its own row. The learned write is the config's default and named anyway, so that a budget
     # whose profile writes geometrically (``chain``) runs the ladder on it; its top there is ``learned_write``

@@ -84,7 +84,8 @@ def cache_episode(episode: TensorDictBase, encoder: GaussianEncoder | None, text
                   chunk: int = 32, keep=(), cube_colours: dict | None = None):
     """What training reads of one decoded demo episode [T]: frozen-encoder outputs, labels, text
     embeddings, action chunks, and the body-motion masks of the memory losses. ``encoder=None`` (a
-    policy without Gaussians, ``policy.memory_type="token2d"``): observations only, no encoder outputs.
+    policy without Gaussians: ``policy.memory_type="token2d"`` without the pointer): observations only,
+    no encoder outputs.
     ``keep``: more keys of the episode copied as they are (e.g. a scripted expert's privileged inputs).
     ``cube_colours``: the task's {colour name: rgb} (``GMTaskEnv.cube_colours``): the label of the
     pointer's memory cue colour, ``named_colour`` [T,3] and ``named_colour_mask`` [T] (``target_head.named_colour``)."""
@@ -445,7 +446,7 @@ def _find_memory(policy):
 
 
 def _find_encoder(policy):
-    """The policy's GaussianEncoder, or None (the token2d variant has none)."""
+    """The policy's GaussianEncoder, or None (a token2d policy without the pointer has none)."""
     try:
         return find_module(policy, GaussianEncoder)
     except KeyError:

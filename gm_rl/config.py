@@ -132,7 +132,7 @@ class PolicyConfig:
     lambda_update: float = 0.5
     lambda_target: float = 1.0  # beyond the paper: L_target, the grounding auxiliary (0: no head)
     target_head: str = "pointer"  # "pointer": TargetPointer over object tokens | "mlp": TargetHead on the context
-    # (memory_type="token2d" has no object tokens: it always gets the "mlp" head)
+    # (with memory_type="token2d" the pointer's object tokens still come from the frozen Gaussian encoder)
     pointer_relation: bool = False  # the object pointer's keys also see each token's distance to the chosen goal
     pointer_goal_looks: bool = False  # the goal pointer's keys also see the tokens' looks (a marker named by colour)
     pointer_goal_token_dropout: float = 0.0  # with pointer_goal_looks: share of training samples whose goal keys lose the UMA-token term (TargetPointer)

@@ -23,11 +23,17 @@ empty and UMA reads only the current frame's tokens (the paper's "w/o memory" ro
 parameters). ``torchrl.modules.utils.get_primers_from_module(policy)`` gives the env its memory primer.
 
 With ``config.policy.memory_type = "token2d"`` (the paper's 2D vs 3D ablation, a MemoryVLA-style
-token bank, ``gm_rl.modules.token_memory``) there are no Gaussians: no GaussianEncoder, no labeler,
-and the memory reads this frame's 2D tokens, so the VisualTokenizer comes before it:
+token bank, ``gm_rl.modules.token_memory``) the memory holds no Gaussians: it stores this frame's 2D
+tokens, so the VisualTokenizer comes before it:
 
     TextEncoder -> ReadQueries -> VisualTokenizer -> TokenMemory -> ProprioEncoder -> Backbone
     -> DiffusionActionHead -> CompletionHead -> MemoryCommit -> [SubtaskTracker]
+
+With the TargetPointer (``target_head="pointer"``, the default) the frame is still perceived as
+Gaussians for the pointer's candidates: GaussianEncoder [-> GaussianLabeler] come first and the
+TokenMemory also lets the object tokens read the bank (``TokenMemory(objects=True)``), so against
+the Gaussian memory only the memory differs. The pointer's cues that read the 3D memory itself
+(``pointer_goal_memory``, ``pointer_ghosts``) are refused.
 
 Its env must carry the bank: ``make_env(..., memory=config)`` with the whole ``Config``.
 The other ablation switches (``gm_rl.config`` lists them) act inside GaussianMemory.
@@ -108,22 +114,29 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
     tau = SUBTASK if p.subtask_source == "predicted" else ("task", "subtask")
     text, read = TextEncoder(p.text_path), ReadQueries(config, tau)
     visual = VisualTokenizer(d, p.visual, p.visual_hidden, p.visual_grid, p.visual_path)
-    if token2d:  # the token bank stores this frame's 2D tokens: the tokenizer runs first
-        memory = TokenMemory(config)
-        front = [text, read, visual, memory]
-    else:
-        memory = GaussianMemory(config, tau)
-        encoder = GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()
-        front = [encoder] + ([GaussianLabeler()] if labels else []) + [text, read, memory, visual]
     if p.target_head not in ("mlp", "pointer"):
         raise ValueError(f"PolicyConfig.target_head must be 'mlp' or 'pointer', got {p.target_head!r}")
-    # the pointer chooses among Gaussian object tokens; a 2D token memory has none, so it gets the MLP head
-    pointer = p.lambda_target > 0 and p.target_head == "pointer" and not token2d
+    # the pointer chooses among the frame's object tokens (Gaussians of the frozen encoder, whatever the memory)
+    pointer = p.lambda_target > 0 and p.target_head == "pointer"
+
+    def perceive():  # (built after the memory: the order its parameters draw from the seed, as ever)
+        return [GaussianEncoder(config.encoder, config.memory.feature_dim).freeze()] + ([GaussianLabeler()] if labels else [])
+
+    if token2d:  # the token bank stores this frame's 2D tokens: the tokenizer runs first
+        for switch, what in (("pointer_goal_memory", "reads the 3D memory's Gaussians under each token"),
+                             ("pointer_ghosts", "points at the 3D memory's ghost bank")):
+            if getattr(p, switch):
+                raise ValueError(f"PolicyConfig.{switch}=True {what}, which policy.memory_type='token2d' has none of: "
+                                 f"set policy.{switch}=False")
+        memory = TokenMemory(config, objects=pointer)
+        front = (perceive() if pointer else []) + [text, read, visual, memory]
+    else:
+        memory = GaussianMemory(config, tau)
+        front = perceive() + [text, read, memory, visual]
     prior = p.action_prior == "pointer"
     if prior and not pointer:
         raise ValueError("PolicyConfig.action_prior='pointer' builds on the TargetPointer's offsets: it needs "
-                         f"target_head='pointer', lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, "
-                         f"{p.lambda_target}, {p.memory_type!r})")
+                         f"target_head='pointer' and lambda_target > 0 (got {p.target_head!r}, {p.lambda_target})")
     if p.pointer_goal_dropout_aux and not p.pointer_goal_label:
         raise ValueError("PolicyConfig.pointer_goal_dropout_aux=True trains the looks-only goal on the goal labels: "
                          "set pointer_goal_label=True too")
@@ -135,8 +148,8 @@ def make_policy(config: Config, env=None, *, labels: bool = False, proprio_dim: 
                          f"and target_head='pointer' (got memory.ghost_capacity={config.memory.ghost_capacity}, "
                          f"target_head={p.target_head!r})")
     if p.completion_cues and not pointer:
-        raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer', "
-                         f"lambda_target > 0 and memory_type='gaussian' (got {p.target_head!r}, {p.lambda_target}, {p.memory_type!r})")
+        raise ValueError("PolicyConfig.completion_cues=True reads the TargetPointer's offsets: it needs target_head='pointer' "
+                         f"and lambda_target > 0 (got {p.target_head!r}, {p.lambda_target})")
     modules = front + [
         ProprioEncoder(proprio_dim or PANDA_PROPRIO_DIM, d),
     ] + ([TargetPointer(d, config.uma.text_dim, config.memory.time_bands, config.memory.t_max, tau,

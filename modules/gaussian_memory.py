@@ -57,21 +57,30 @@ STREAK = ("policy", "completion_streak")  # with completion_confirm > 1: the hea
 def tracker_state(cfg: Config) -> tuple[Composite, dict]:
     """The sub-task tracker's state under ``"policy"`` and its reset values: ``("policy","subtask")``
     int64 [1] and ``("policy","completed")`` bool [1], zero; with ``cfg.policy.completion_confirm`` > 1
-    also ``("policy","completion_streak")`` int64 [1], zero (``SubtaskTracker``)."""
+    also ``("policy","completion_streak")`` int64 [1], zero (``SubtaskTracker``); with
+    ``cfg.policy.pointer_filter`` also the pointers' belief at the previous step (``TargetPointer``):
+    ``("policy","pointer_belief"|"pointer_belief_centroid")`` float [2,N_o] / [N_o,3], zero, and
+    ``("policy","pointer_belief_subtask")`` int64 [1], -1 (no belief yet)."""
     tracker = Composite(subtask=Unbounded(shape=(1,), dtype=torch.int64), completed=Binary(n=1, shape=(1,), dtype=torch.bool))
     defaults = {SUBTASK: 0, COMPLETED: 0}
     if cfg.policy.completion_confirm > 1:
         tracker["completion_streak"] = Unbounded(shape=(1,), dtype=torch.int64)
         defaults[STREAK] = 0
+    if cfg.policy.pointer_filter:  # the pointers' belief at the previous step (TargetPointer), none at reset
+        n_o = cfg.encoder.max_objects + (cfg.memory.ghost_capacity if cfg.policy.pointer_ghosts else 0)  # the candidates
+        tracker["pointer_belief"] = Unbounded(shape=(2, n_o), dtype=torch.float32)
+        tracker["pointer_belief_centroid"] = Unbounded(shape=(n_o, 3), dtype=torch.float32)
+        tracker["pointer_belief_subtask"] = Unbounded(shape=(1,), dtype=torch.int64)
+        defaults.update({("policy", "pointer_belief"): 0.0, ("policy", "pointer_belief_centroid"): 0.0,
+                         ("policy", "pointer_belief_subtask"): -1})
     return tracker, defaults
 
 
 def memory_primer(cfg: Config) -> TensorDictPrimer:
     """A ``TensorDictPrimer`` of the policy's recurrent state, zero at reset: an empty memory of
     ``cfg.memory`` under ``("memory", ...)`` and the sub-task tracker's ``("policy","subtask")``
-    int64 [1] and ``("policy","completed")`` bool [1] (``tracker_state``); with ``cfg.policy.pointer_filter`` also the
-    pointers' ``("policy","pointer_belief"|"pointer_belief_centroid")`` float [2,N_o] / [N_o,3] and
-    ``("policy","pointer_belief_subtask")`` int64 [1] (-1: no belief yet).
+    int64 [1] and ``("policy","completed")`` bool [1], with the pointers' belief where
+    ``cfg.policy.pointer_filter`` is set (``tracker_state``).
 
     With ``cfg.policy.memory_type="token2d"`` the memory is the 2D token bank of
     ``gm_rl.modules.token_memory`` instead (its own ``("memory", ...)`` keys): pass the whole
@@ -90,13 +99,6 @@ def memory_primer(cfg: Config) -> TensorDictPrimer:
         defaults[("memory", *((key,) if isinstance(key, str) else key))] = float(scalar)  # except quat (see tokens)
     tracker, reset = tracker_state(cfg)
     defaults.update(reset)
-    if cfg.policy.pointer_filter:  # the pointers' belief at the previous step (TargetPointer), none at reset
-        n_o = cfg.encoder.max_objects + (cfg.memory.ghost_capacity if cfg.policy.pointer_ghosts else 0)  # the candidates
-        tracker["pointer_belief"] = Unbounded(shape=(2, n_o), dtype=torch.float32)
-        tracker["pointer_belief_centroid"] = Unbounded(shape=(n_o, 3), dtype=torch.float32)
-        tracker["pointer_belief_subtask"] = Unbounded(shape=(1,), dtype=torch.int64)
-        defaults.update({("policy", "pointer_belief"): 0.0, ("policy", "pointer_belief_centroid"): 0.0,
-                         ("policy", "pointer_belief_subtask"): -1})
     return TensorDictPrimer(Composite(memory=leaves, policy=tracker), default_value=defaults, expand_specs=True)
 
 
@@ -134,6 +136,32 @@ class ReadQueries(TensorDictModuleBase):
         return tensordict
 
 
+LIVE_KEYS = [("live", k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature", "valid", "group")]
+
+
+def object_queries(tokenizer: GaussianTokenizer, tensordict: TensorDictBase, n_o: int, tcp_relative: bool):
+    """Q_obs, the observation's object tokens before any attention: the live Gaussians' tokens
+    mean-pooled per object slot plus PE_3D of the slot's centroid (and, with ``tcp_relative``, the
+    centroid's encoding relative to the TCP). tensordict [B] with ``live`` [B,M], ``("objects","centroid")``
+    [B,N_o,3] and, with ``tcp_relative``, ``("obs","proprio")`` [B,P] ending with the TCP pose (p, wxyz)
+    -> (q_obs [B,N_o,d], the TCP position [B,3] or None)."""
+    live = tensordict.get("live")
+    centroid = tensordict.get(("objects", "centroid"))
+    live_tokens = tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
+    q_obs = pool_objects(live_tokens, live.get("group"), n_o) + tokenizer.pos_encoding(centroid)
+    if not tcp_relative:
+        return q_obs, None
+    proprio = tensordict.get(("obs", "proprio"), None)
+    if proprio is None or proprio.shape[-1] < 7:
+        raise ValueError(
+            "MemoryConfig.tcp_relative needs ('obs','proprio') [B,P] ending with the TCP pose (p, wxyz), "
+            f"got {None if proprio is None else tuple(proprio.shape)}; set memory.tcp_relative=False "
+            "for an agent without a TCP"
+        )
+    origin = proprio[..., -7:-4].to(centroid.dtype)
+    return q_obs + tokenizer.relative_encoding(centroid, origin), origin
+
+
 TOKEN_KEYS = ("mean", "log_scale", "quat", "opacity", "color", "feature", "t_modified", "valid", "existence")
 
 
@@ -165,9 +193,8 @@ class GaussianMemory(TensorDictModuleBase):
         self.writer = MemoryWriter(mem, d, time_dim, cfg.uma.eta_hidden)
         spec = mem.spec()
         self.mem_keys = [("memory", *((k,) if isinstance(k, str) else k)) for k in memory_keys(spec)]
-        live = [("live", k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature", "valid", "group")]
         objects = [("objects", k) for k in ("centroid", "mask")]
-        self.in_keys = live + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
+        self.in_keys = LIVE_KEYS + objects + self.mem_keys + [("uma", "read_queries"), "step_count", subtask_key]
         if mem.tcp_relative:
             self.in_keys.append(("obs", "proprio"))
         self.out_keys = [("uma", k) for k in ("z_mem", "q_obs", "match", "eta", "p_new", "displacement", "inserted", "pruned")] + [
@@ -242,19 +269,7 @@ class GaussianMemory(TensorDictModuleBase):
         obs_mask = tensordict.get(("objects", "mask"))
         centroid = tensordict.get(("objects", "centroid"))
 
-        live_tokens = self.tokenizer(*(live.get(k) for k in ("mean", "log_scale", "quat", "opacity", "color", "feature")))
-        q_obs = pool_objects(live_tokens, live.get("group"), n_o) + self.tokenizer.pos_encoding(centroid)
-        origin = None
-        if self.cfg.memory.tcp_relative:  # the TCP position: proprio ends with the TCP pose (p, wxyz)
-            proprio = tensordict.get(("obs", "proprio"), None)
-            if proprio is None or proprio.shape[-1] < 7:
-                raise ValueError(
-                    "MemoryConfig.tcp_relative needs ('obs','proprio') [B,P] ending with the TCP pose (p, wxyz), "
-                    f"got {None if proprio is None else tuple(proprio.shape)}; set memory.tcp_relative=False "
-                    "for an agent without a TCP"
-                )
-            origin = proprio[..., -7:-4].to(centroid.dtype)
-            q_obs = q_obs + self.tokenizer.relative_encoding(centroid, origin)
+        q_obs, origin = object_queries(self.tokenizer, tensordict, n_o, self.cfg.memory.tcp_relative)
         # Only the slots occupied in some env of the batch are tokenized and attended: a free slot's
         # logit is -1e9, so its attention weight is exactly 0 and leaving it out changes nothing
         # but the cost (an empty memory, e.g. at the start of every episode, costs no tokens).

@@ -32,11 +32,22 @@ write is due, as for the Gaussian memory); with ``"write_memory"`` [B,1] False n
 is skipped (single-step training). Gradients flow through the stored tokens across steps in
 sequence-mode training (to the projection and the ``VisualTokenizer``).
 
+- **Object queries** (``objects=True``; ``make_policy`` sets it where the policy has the
+  ``TargetPointer``, whose candidates are object tokens): the frame is also perceived as Gaussians
+  by the frozen FF-3DGS encoder, and its object tokens Q_obs [B,N_o,d] (``object_queries``, the
+  same as ``GaussianMemory``'s) join the UMA rows, [Q_obs; current tokens; read queries], padded
+  objects masked out of self-attention. The rows of Q_obs after the layers go to
+  ``("uma","q_obs")``, as ``GaussianMemory`` writes them, so the pointer chooses among objects that
+  have read the 2D bank instead of the 3D memory. Only the memory differs between the two variants:
+  the perception of the current frame is the same.
+
 Keys (batch dims [B]): reads ``("policy","z_2d")`` [B,P,d_llm], ``("uma","read_queries")`` [B,K,d],
-``("memory", "token"|"time"|"valid")``, ``"step_count"`` [B,1] and optionally ``"write_memory"``;
-writes ``("uma","z_mem")`` [B,K,d_llm], ``("uma","inserted")`` [B] (tokens that took an entry of
-their own), ``("uma","pruned")`` [B] (entries that left the bank: FIFO evictions, or new tokens
-merged into an existing entry) and ``("next","memory", ...)``.
+``("memory", "token"|"time"|"valid")``, ``"step_count"`` [B,1] and optionally ``"write_memory"``
+(with ``objects=True`` also ``live`` [B,M], ``("objects","centroid"|"mask")`` [B,N_o,3] / [B,N_o]
+and, with ``memory.tcp_relative``, ``("obs","proprio")``); writes ``("uma","z_mem")`` [B,K,d_llm],
+``("uma","inserted")`` [B] (tokens that took an entry of their own), ``("uma","pruned")`` [B]
+(entries that left the bank: FIFO evictions, or new tokens merged into an existing entry),
+``("next","memory", ...)`` and, with ``objects=True``, ``("uma","q_obs")`` [B,N_o,d].
 """
 from __future__ import annotations
 
@@ -50,7 +61,8 @@ from torchrl.envs import TensorDictPrimer
 
 from gm_rl.config import Config, check_choice
 from gm_rl.encodings import pe_time
-from gm_rl.modules.gaussian_memory import tracker_state
+from gm_rl.modules.gaussian_memory import LIVE_KEYS, object_queries, tracker_state
+from gm_rl.modules.gaussian_tokens import GaussianTokenizer
 from gm_rl.modules.uma import UMALayer
 
 BANK_KEYS = ("token", "time", "valid")
@@ -165,13 +177,19 @@ def empty_bank(batch: int, slots: int, dim: int, device=None) -> TensorDict:
 
 
 class TokenMemory(TensorDictModuleBase):
-    """Read and write the 2D token bank (see the module docstring)."""
+    """Read and write the 2D token bank (see the module docstring); ``objects=True``: the observation's
+    object tokens read it too and are written to ``("uma","q_obs")``."""
 
-    in_keys = [("policy", "z_2d"), ("uma", "read_queries"), *MEMORY_KEYS, "step_count"]
-    out_keys = [("uma", "z_mem"), ("uma", "inserted"), ("uma", "pruned")] + [("next", *k) for k in MEMORY_KEYS]
-
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, objects: bool = False):
         super().__init__()
+        self.in_keys = [("policy", "z_2d"), ("uma", "read_queries"), *MEMORY_KEYS, "step_count"]
+        self.out_keys = [("uma", "z_mem"), ("uma", "inserted"), ("uma", "pruned")] + [("next", *k) for k in MEMORY_KEYS]
+        self.tokenizer = None
+        if objects:  # the same object tokens as GaussianMemory's Q_obs, from the frozen encoder's live Gaussians
+            self.tokenizer = GaussianTokenizer(cfg.memory, cfg.uma.dim)
+            self.in_keys += LIVE_KEYS + [("objects", "centroid"), ("objects", "mask")]
+            self.in_keys += [("obs", "proprio")] if cfg.memory.tcp_relative else []
+            self.out_keys.append(("uma", "q_obs"))
         mem, uma = cfg.memory, cfg.uma
         check_choice("memory.token_consolidation", mem.token_consolidation)
         if mem.token_bank < 1:
@@ -231,11 +249,19 @@ class TokenMemory(TensorDictModuleBase):
         age_features = self.time_features((t.unsqueeze(1) - time).clamp(min=0))  # [B,S,2N_T]
         keys = tokens + self.proj_time(age_features)
         bias = self.time_bias(age_features).squeeze(-1)
-        q_obs = current + self.proj_time(self.time_features(torch.zeros_like(t))).unsqueeze(1)  # age 0
-        q = torch.cat([q_obs, tensordict.get(("uma", "read_queries"))], 1)
+        q_2d = current + self.proj_time(self.time_features(torch.zeros_like(t))).unsqueeze(1)  # age 0
+        read = tensordict.get(("uma", "read_queries"))
+        q, pad, n_o = torch.cat([q_2d, read], 1), None, 0
+        if self.tokenizer is not None:
+            q_obs, _ = object_queries(self.tokenizer, tensordict, self.cfg.encoder.max_objects, self.cfg.memory.tcp_relative)
+            n_o = q_obs.shape[1]
+            pad = torch.cat([~tensordict.get(("objects", "mask")), torch.zeros(q.shape[:2], dtype=torch.bool, device=q.device)], 1)
+            q = torch.cat([q_obs, q], 1)
         for layer in self.layers:
-            q, _ = layer(q, None, keys, bias, valid)
-        tensordict.set(("uma", "z_mem"), self.read_proj(q[:, current.shape[1]:]))
+            q, _ = layer(q, pad, keys, bias, valid)
+        tensordict.set(("uma", "z_mem"), self.read_proj(q[:, n_o + current.shape[1]:]))
+        if self.tokenizer is not None:
+            tensordict.set(("uma", "q_obs"), q[:, :n_o])  # the object tokens after reading the bank (TargetPointer)
 
         write = tensordict.get("write_memory", None)
         write = torch.ones_like(t, dtype=torch.bool) if write is None else write.reshape(-1).bool()

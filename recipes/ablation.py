@@ -13,8 +13,12 @@ targets, with the task's measured profile (``CHAIN_TASKS``; HiddenBin and PutBac
 variant's ``--set`` overrides after it. Its ``full`` is that profile, which already holds the
 decoupled readout and the geometric write: ``decoupled`` shares its run, and the paper's UMA
 (``unified``) and learned write (``learned_write``; refused with PutBack's ghost bank) are rows of
-their own. Variants that change only the learned write's gate are refused under the geometric write
-(they would train the same policy again). Extra arguments go to chain.py then.
+their own. A learned write gets its writer fitted alone (chain.py's stage 3b), and the eta ladder
+(``fixed_eta`` .. ``soft_existence``) runs on it; a gate passed through to the geometric write is
+refused (it would train the same policy again). ``token2d`` keeps the pointer over the frame's
+object tokens, which read the 2D bank instead of the 3D memory, its read fitted in the memory-cue
+passes (refused on PutBack, whose goal pointer points at the 3D memory's ghost bank). Extra
+arguments go to chain.py then.
 
 One *cell* = one ``recipes/bc_curriculum.py`` run (called in-process through its ``main(argv)``):
 a variant's arguments (``gm_rl.ablation.VARIANTS``: mostly ``--set`` config overrides) x a task x a
@@ -373,7 +377,9 @@ def chain_budget_line(args: Args, grid: list[dict], tasks=None) -> str:
     return (f"Budget `{args.budget}`: each cell is one `recipes/chain.py` run, issue 5's measured chain. "
             + "; ".join(parts) + f"{extra}. `full` is the task's profile itself (`gm_rl/profiles.py`: the decoupled "
             "readout and the geometric write), so `decoupled` shares its run, and `unified` / `learned_write` are the "
-            "paper's choices put back one at a time. One model per variant x task x seed, evaluated at every horizon k;")
+            "paper's choices put back one at a time (a learned write's writer is fitted alone, chain.py's stage 3b, "
+            "and the eta ladder runs on it); `token2d`'s object tokens read a 2D token bank instead of the 3D memory, "
+            "its read fitted in the memory-cue passes. One model per variant x task x seed, evaluated at every horizon k;")
 
 
 def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None = None, bc=None) -> str:

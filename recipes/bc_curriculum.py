@@ -241,9 +241,8 @@ def main(argv=None):
     policy = make_policy(cfg)
     # the frozen encoder's pixel sampling is seeded, so the cache (and a resumed run) is reproducible
     from gm_rl.modules.gaussian_encoder import GaussianEncoder
-    from gm_rl.policy import find_module
-    if cfg.policy.memory_type == "gaussian":  # the token2d variant has no Gaussian encoder
-        find_module(policy, GaussianEncoder).generator = torch.Generator().manual_seed(args.seed)
+    if isinstance(policy.module[0], GaussianEncoder):  # (a token2d policy without the pointer has none)
+        policy.module[0].generator = torch.Generator().manual_seed(args.seed)
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds

@@ -18,7 +18,8 @@ Top to bottom, each stage resumable (a finished stage is skipped, a killed one r
     it broke the read stream);
 (4) the memory cue's gate, fitted alone in ``--cue-iterations`` sequence passes with the memory
     threaded through whole episodes (run ``<run-name>_cue``; session 17: the gate is trained only
-    by the goal's loss in sequence mode);
+    by the goal's loss in sequence mode); with a 2D token memory (``policy.memory_type=token2d``)
+    the same passes fit its read instead (``sequence_fit``);
 (5) the object pointer's colour match, fitted alone in ``--colour-iterations`` single steps (run
     ``<run-name>_colour``, ``policy.pointer_object_colour``; session 21: the object pointer chose a
     cube of another colour, once the marker's, in all 5 failed validation episodes traced);
@@ -117,6 +118,20 @@ def fits_write(config) -> bool:
     """Whether ``config``'s policy has a learned write for stage 3b to fit: a Gaussian memory that is
     written (``policy.memory``) by the learned write stream, not the profiles' geometric rule."""
     return bool(config.policy.memory) and config.policy.memory_type == "gaussian" and config.memory.write_rule == "learned"
+
+
+def sequence_fit(config) -> tuple[str, list]:
+    """Stage 4's name and what it trains (``recipes/bc_curriculum.py``'s ``--train-only`` / ``--lr-mult``):
+    the pointer's memory cue gate, or with a 2D token memory (``policy.memory_type="token2d"``, whose
+    bank single steps never write, as the Gaussian memory's cue reads nothing there) the whole
+    ``TokenMemory``: the layers by which the bank is read, trained in the same passes."""
+    if config.policy.memory_type != "token2d":
+        return "4 memory cue", ["--train-only", "goal_memory_gate", "--lr-mult", "goal_memory_gate=5"]
+    from gm_rl.modules.token_memory import TokenMemory
+    from gm_rl.policy import make_policy
+
+    index = next(i for i, m in enumerate(make_policy(config).module) if isinstance(m, TokenMemory))
+    return "4 memory read", ["--train-only", f"module.{index}."]
 
 
 def write_json(path: Path, obj) -> None:
@@ -265,8 +280,8 @@ def main(argv=None):
         rounds = ""
 
     # ---- 3b. a learned write's writer, on the memory losses alone ---------------------------
-    cue = f"{args.run_name}_cue"
-    if args.write_iterations > 0 and fits_write(bc_curriculum.recipe_config(bc_curriculum.parse_args(["--profile", args.profile, *sets]))):
+    config = bc_curriculum.recipe_config(bc_curriculum.parse_args(["--profile", args.profile, *sets]))  # every stage's model
+    if args.write_iterations > 0 and fits_write(config):
         write = f"{args.run_name}_write"
         if superseded(run / write, dict(init_from=policy)):
             record["seconds"].pop("3b write stream", None)
@@ -280,16 +295,17 @@ def main(argv=None):
                 *[x for o in [*profile_overrides(args.profile), *WRITE_FIT, *args.overrides] for x in ("--set", o)]]))
         policy = str(run / write / "checkpoint.pt")
 
-    # ---- 4. the memory cue's gate, in sequence mode ---------------------------------------
+    # ---- 4. the memory cue's gate (a 2D token memory: its read), in sequence mode -------------
     if args.cue_iterations > 0:
+        cue, (stage, fit) = f"{args.run_name}_cue", sequence_fit(config)
         if superseded(run / cue, dict(init_from=policy, extra_data=rounds)):
-            record["seconds"].pop("4 memory cue", None)
-        started_from(cue, "4 memory cue", "cue_from", sha256_file(policy))  # a refitted write keeps its path
+            record["seconds"].pop(stage, None)
+        started_from(cue, stage, "cue_from", sha256_file(policy))  # a refitted write keeps its path
         if not dagger.run_finished(run / cue, args.cue_iterations):
-            timed("4 memory cue", lambda: bc_curriculum.main([
+            timed(stage, lambda: bc_curriculum.main([
                 "--run-name", cue, *data, "--init-from", policy, "--extra-data", rounds, "--pretrain-iterations", "0",
                 "--iterations", str(args.cue_iterations), "--curriculum", "10:1.0", "--lr", "3e-4", "--ckpt-every", "5",
-                "--train-only", "goal_memory_gate", "--lr-mult", "goal_memory_gate=5"]))
+                *fit]))
         policy = str(run / cue / "checkpoint.pt")
 
     # ---- 5. the object pointer's colour match, on single steps --------------------------------

@@ -422,7 +422,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
 
 
 @pytest.mark.parametrize("variant, match", [
-    ("token2d", "memory_type='gaussian'"),  # the profile's pointer prior has no 2D-token form
+    ("token2d", "ghost bank"),  # PutBack's goal pointer points at the 3D memory's ghost bank
     ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
     ("fixed_eta", "geometric"),  # so is every rung of the eta ladder, which names the learned write
     ("two_view", "--cameras"),  # chain.py takes only --set overrides
@@ -435,12 +435,14 @@ def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, v
     assert fake.calls == []
 
 
-def test_chain_budget_runs_the_eta_ladder_on_the_learned_write_and_refuses_a_gate_the_geometric_one_ignores(tmp_path):
+def test_chain_budget_runs_the_eta_ladder_and_the_2d_memory_on_hiddenbin_and_refuses_a_gate_the_geometric_write_ignores(tmp_path):
     recipe = load_recipe()
     fake = FakeChain(recipe.load_chain())
-    argv = _chain_argv(tmp_path, "--variants", "fixed_eta,learned_write", "--tasks", HB)
+    argv = _chain_argv(tmp_path, "--variants", "fixed_eta,learned_write,token2d", "--tasks", HB)
     recipe.main(argv, train_cell=fake)
     by = {a.run_name.split(ab.SEP)[0]: a for a in fake.calls}
+    assert by["token2d"].overrides == ["policy.memory_type=token2d", "policy.pointer_goal_memory=False",
+                                       "policy.lambda_goal_memory_colour=0.0"]  # the 3D memory's own cue off
     assert by["fixed_eta"].overrides == ["memory.write_rule=learned", "memory.fixed_eta=0.3", "memory.soft_existence=False"]
     assert by["learned_write"].overrides == ["memory.write_rule=learned"] and by["fixed_eta"].profile == "hiddenbin"
     fake.calls.clear()

@@ -97,6 +97,35 @@ def test_a_learned_write_gets_its_writer_fitted_alone_before_the_cue(tmp_path):
     assert (tmp_path / "runs" / "lw_cue.superseded-0").is_dir() and (tmp_path / "runs" / "lw_cue" / "checkpoint.pt").exists()
 
 
+@pytest.mark.slow
+def test_a_2d_token_memory_gets_its_read_fitted_in_the_sequence_stage(tmp_path):
+    import chain
+    import torch
+
+    from gm_rl.modules.token_memory import TokenMemory
+    from gm_rl.policy import load_policy
+
+    argv = ["--run-name", "t2", "--demos", "2", "--demo-subtasks", "2", "--demo-workers", "0", "--bc-iterations", "2",
+            "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-subtasks", "2", "--dagger-iterations", "2",
+            "--dagger-workers", "1", "--cue-iterations", "1", "--colour-iterations", "0", "--eval-episodes", "1",
+            "--eval-subtasks", "2", "--eval-workers", "1", "--steps-per-subtask", "10", "--no-eval-memory-off",
+            *[x for o in ("policy.memory_type=token2d", "policy.pointer_goal_memory=False",
+                          "policy.lambda_goal_memory_colour=0.0") for x in ("--set", o)],
+            "--demo-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain"),
+            "--cache-dir", str(tmp_path / "cache")]
+    record = chain.main(argv)
+    assert list(record["seconds"]) == ["1 demonstrations", "2 behaviour cloning", "3 dagger", "4 memory read",
+                                       "eval 2 policy.pointer_filter=0.8 x1"]
+    policy, cfg, _ = load_policy(str(tmp_path / "runs" / "t2_cue" / "checkpoint.pt"))
+    index = next(i for i, m in enumerate(policy.module) if isinstance(m, TokenMemory))
+    assert cfg.policy.memory_type == "token2d" and index > 0  # the frozen encoder perceives the frame first
+    fitted = torch.load(tmp_path / "runs" / "t2_cue" / "checkpoint.pt", weights_only=False)["policy"]
+    bc = torch.load(tmp_path / "runs" / "t2_dag_r0" / "checkpoint.pt", weights_only=False)["policy"]  # (its rollouts: workers)
+    moved = {int(k.split(".")[1]) for k in bc if bc[k].is_floating_point() and not torch.equal(bc[k], fitted[k])}
+    assert moved == {index}  # only the bank's read was fitted
+    assert record["evals"][0]["episodes"] == 1
+
+
 def test_chain_table_names_the_chains_own_arguments():
     """A chain run in-process (recipes/ablation.py's cells) records its arguments, not the caller's."""
     import chain

@@ -146,7 +146,7 @@ def test_make_policy_picks_the_grounding_head():
 
     assert heads() == ["TargetPointer"]  # the default
     assert heads(**{"policy.target_head": "mlp"}) == ["TargetHead"]
-    assert heads(**{"policy.memory_type": "token2d"}) == ["TargetHead"]  # no object tokens to point at
+    assert heads(**{"policy.memory_type": "token2d"}) == ["TargetPointer"]  # the frame's objects still are Gaussians
     assert heads(**{"policy.lambda_target": 0.0}) == []
 
 

@@ -16,6 +16,7 @@ from gm_rl.modules.decoupled_memory_attention import DecoupledMemoryAttention
 from gm_rl.modules.gaussian_encoder import GaussianEncoder
 from gm_rl.modules.gaussian_memory import GaussianMemory, ReadQueries
 from gm_rl.modules.memory_writer import MemoryWriter, object_sizes_of_slots
+from gm_rl.modules.target_head import TargetPointer
 from gm_rl.modules.text_encoder import TextEncoder
 from gm_rl.modules.token_memory import TokenMemory
 from gm_rl.modules.uma import UnifiedMemoryAttention
@@ -266,10 +267,10 @@ def test_fixed_eta_is_constant_on_live_slots():
     assert (eta[~memory["valid"]] == 0).all()
 
 
-def test_token2d_policy_has_no_gaussians_and_tokenizes_before_its_memory():
-    policy = make_policy(policy_config(**VARIANTS["token2d_fifo"]))
+def test_token2d_policy_without_the_pointer_has_no_gaussians_and_tokenizes_before_its_memory():
+    policy = make_policy(policy_config(**VARIANTS["token2d_fifo"], **{"policy.target_head": "mlp"}))
     kinds = [type(m) for m in policy.module]
-    assert GaussianEncoder not in kinds and GaussianMemory not in kinds
+    assert GaussianEncoder not in kinds and GaussianMemory not in kinds and TargetPointer not in kinds
     assert kinds.index(VisualTokenizer) < kinds.index(TokenMemory)
     assert not [k for k in policy.in_keys if (k[0] if isinstance(k, tuple) else k) in ("privileged", "live")]
     with torch.no_grad():
@@ -278,6 +279,28 @@ def test_token2d_policy_has_no_gaussians_and_tokenizes_before_its_memory():
     tokens_per_step = 2 * policy.config.policy.visual_grid ** 2  # 2 views x grid^2
     assert td["uma", "memory_size"].item() == tokens_per_step
     assert second["uma", "memory_size"].item() == 2 * tokens_per_step
+
+
+def test_token2d_policy_with_the_pointer_perceives_gaussians_whose_objects_read_the_bank():
+    policy = make_policy(policy_config(**VARIANTS["token2d_fifo"]))  # target_head="pointer", the default
+    kinds = [type(m) for m in policy.module]
+    assert kinds[0] is GaussianEncoder and GaussianMemory not in kinds
+    assert kinds.index(VisualTokenizer) < kinds.index(TokenMemory) < kinds.index(TargetPointer)
+    assert ("uma", "q_obs") in memory_module(policy).out_keys
+    with torch.no_grad():
+        first = policy(rollout_step(policy))
+        td = rollout_step(policy, t=1, memory=first["next", "memory"])
+        second = policy(td.clone())
+        empty = policy(rollout_step(policy, t=1))  # the same frame, nothing in the bank
+    n_o = policy.config.encoder.max_objects
+    assert second["uma", "q_obs"].shape == (1, n_o, policy.config.uma.dim)
+    assert second["uma", "memory_size"].item() == 2 * 2 * policy.config.policy.visual_grid ** 2
+    assert not torch.allclose(second["uma", "q_obs"], empty["uma", "q_obs"])  # the objects read what the bank holds
+    assert torch.isfinite(second["policy", "target_offset"]).all()
+    for switch in ("pointer_goal_memory", "pointer_ghosts"):  # the pointer's cues that read the 3D memory itself
+        with pytest.raises(ValueError, match=f"policy.{switch}=False"):
+            make_policy(policy_config(**VARIANTS["token2d_fifo"], **{f"policy.{switch}": True,
+                                                                   "memory.ghost_capacity": 4}))
 
 
 def test_bad_variant_values_name_the_field():
