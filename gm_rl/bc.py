@@ -445,7 +445,7 @@ def _find_memory(policy):
     raise KeyError("no GaussianMemory or TokenMemory in the policy")
 
 
-def _find_encoder(policy):
+def find_encoder(policy):
     """The policy's GaussianEncoder, or None (a token2d policy without the pointer has none)."""
     try:
         return find_module(policy, GaussianEncoder)
@@ -521,7 +521,7 @@ def cache_dataset(dataset, policy, indices=None, progress: bool = True, relabel:
     (``gm_rl.data.episode_cache``; the same episodes, bytes for bytes)."""
     from gm_rl.data.relabel import expert_for, relabel_actions
 
-    encoder = _find_encoder(policy)
+    encoder = find_encoder(policy)
     text = find_module(policy, TextEncoder)
     indices = range(len(dataset)) if indices is None else indices
     if cache_dir:

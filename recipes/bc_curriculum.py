@@ -198,7 +198,7 @@ def main(argv=None):
     import torch
     from tqdm import tqdm
 
-    from gm_rl.bc import SequenceBC, cache_dataset, collate, fit_normalizers, learning_rate, sample_steps
+    from gm_rl.bc import SequenceBC, cache_dataset, collate, find_encoder, fit_normalizers, learning_rate, sample_steps
     from gm_rl.checkpoint import load_checkpoint, save_checkpoint
     from gm_rl.config import as_dict, config_changes
     from gm_rl.data import DemoDataset, collect_demos
@@ -240,9 +240,9 @@ def main(argv=None):
     torch.manual_seed(args.seed)
     policy = make_policy(cfg)
     # the frozen encoder's pixel sampling is seeded, so the cache (and a resumed run) is reproducible
-    from gm_rl.modules.gaussian_encoder import GaussianEncoder
-    if isinstance(policy.module[0], GaussianEncoder):  # (a token2d policy without the pointer has none)
-        policy.module[0].generator = torch.Generator().manual_seed(args.seed)
+    encoder = find_encoder(policy)
+    if encoder is not None:
+        encoder.generator = torch.Generator().manual_seed(args.seed)
     episodes, subtasks = [], []
     for env_id, ds in datasets.items():
         idx = [i for i in range(len(ds)) if ds.metas[i]["seed"] < args.demos]  # the first --demos seeds
