@@ -223,8 +223,8 @@ def resolve_cell(argv: list[str], chain: bool, bc):
         config_module.check_variants(cfg)
         return parsed, cfg
     parsed = load_chain().parse_args(argv)
-    cfg = bc.recipe_config(bc.parse_args(["--profile", parsed.profile, *[x for o in parsed.overrides for x in ("--set", o)]]))
-    make_policy(cfg)  # the profile's heads against the variant (e.g. the pointer prior has no 2D-token form); 1 s
+    cfg = load_chain().model_config(parsed)
+    make_policy(cfg)  # the profile's heads against the variant (e.g. token2d refuses the 3D memory's own cues); 1 s
     if cfg.policy.pointer_ghosts:
         check_ghost_config(cfg)
     if cfg.memory.write_rule == "geometric":

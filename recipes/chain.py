@@ -120,6 +120,16 @@ def fits_write(config) -> bool:
     return bool(config.policy.memory) and config.policy.memory_type == "gaussian" and config.memory.write_rule == "learned"
 
 
+def model_config(args: Args):
+    """The Config every training stage of the chain ``args`` builds: recipes/bc_curriculum.py's, with
+    the profile's overrides and then ``--set``'s."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    import bc_curriculum
+
+    return bc_curriculum.recipe_config(bc_curriculum.parse_args(
+        ["--profile", args.profile, *[x for o in args.overrides for x in ("--set", o)]]))
+
+
 def sequence_fit(config) -> tuple[str, list]:
     """Stage 4's name and what it trains (``recipes/bc_curriculum.py``'s ``--train-only`` / ``--lr-mult``):
     the pointer's memory cue gate, or with a 2D token memory (``policy.memory_type="token2d"``, whose
@@ -280,7 +290,7 @@ def main(argv=None):
         rounds = ""
 
     # ---- 3b. a learned write's writer, on the memory losses alone ---------------------------
-    config = bc_curriculum.recipe_config(bc_curriculum.parse_args(["--profile", args.profile, *sets]))  # every stage's model
+    config = model_config(args)
     if args.write_iterations > 0 and fits_write(config):
         write = f"{args.run_name}_write"
         if superseded(run / write, dict(init_from=policy)):
