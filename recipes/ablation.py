@@ -17,8 +17,9 @@ their own. A learned write gets its writer fitted alone (chain.py's stage 3b), a
 (``fixed_eta`` .. ``soft_existence``) runs on it; a gate passed through to the geometric write is
 refused (it would train the same policy again). ``token2d`` keeps the pointer over the frame's
 object tokens, which read the 2D bank instead of the 3D memory, its read fitted in the memory-cue
-passes (refused on PutBack, whose goal pointer points at the 3D memory's ghost bank). Extra
-arguments go to chain.py then.
+passes (refused on PutBack, whose goal pointer points at the 3D memory's ghost bank).
+``two_view``'s rig reaches every stage of its chain (its demonstrations are a dataset of their own).
+Extra arguments go to chain.py then.
 
 One *cell* = one ``recipes/bc_curriculum.py`` run (called in-process through its ``main(argv)``):
 a variant's arguments (``gm_rl.ablation.VARIANTS``: mostly ``--set`` config overrides) x a task x a
@@ -122,6 +123,8 @@ CHAIN_TASKS: dict[str, list[str]] = {
 # The learned write's fields: a variant changing them trains nothing different under the geometric write
 LEARNED_WRITE_FIELDS = ("memory.eta_mode", "memory.fixed_eta", "memory.soft_existence", "memory.visibility_aware",
                         "memory.displacement")
+# the variants' flags recipes/chain.py takes as bc_curriculum does (a rig: chain.py passes it to every stage)
+CHAIN_VARIANT_FLAGS = ("--set", "--cameras")
 CELL_FLAGS = ("--run-name", "--env-ids", "--env-id", "--seed", "--eval-subtasks", "--out", "--chain-dir",
               "--profile")  # set per cell by this recipe
 
@@ -193,10 +196,10 @@ def cell_argv(args: Args, variant: str, task: str, seed: int, run_name: str, hor
         if task not in CHAIN_TASKS:
             raise SystemExit(f"ablation: --budget {args.budget} has no measured chain for {task}; "
                              f"expected tasks among {sorted(CHAIN_TASKS)} (recipes/ablation.py CHAIN_TASKS)")
-        flags = [a for a in ab.VARIANTS[variant][::2] if a != "--set"]
+        flags = [a for a in ab.VARIANTS[variant][::2] if a not in CHAIN_VARIANT_FLAGS]
         if flags:
             raise SystemExit(f"ablation: variant {variant!r} needs bc_curriculum's {flags}, which recipes/chain.py "
-                             f"does not take; --budget {args.budget} runs only --set variants")
+                             f"does not take; --budget {args.budget} runs variants of {list(CHAIN_VARIANT_FLAGS)} only")
     root = Path(args.out) / args.budget
     argv = [*(CHAIN_TASKS[task] if chain else []), *BUDGETS[args.budget], *args.bc_args, *ab.VARIANTS[variant],
             "--demo-dir", args.demo_dir]

@@ -67,6 +67,7 @@ class Args:
     demos: int = 240
     demo_subtasks: str = "2,3,3,4,5"
     demo_workers: int = 2
+    cameras: str = "three_view"  # camera rig (envs/rigs.py) of the demonstrations and every training stage; DAgger's rollouts and the evaluations take the checkpoint's
     bc_iterations: int = 1500  # single steps from scratch
     bc_lr: float = 1e-3
     dagger_rounds: int = 3
@@ -217,9 +218,11 @@ def main(argv=None):
     import memory_fit
     from gm_rl.checkpoint import sha256_file
     from gm_rl.data import collect_demos
+    from gm_rl.envs.rigs import check_rig
     from gm_rl.profiles import profile_inference, profile_overrides
 
-    profile_overrides(args.profile)  # an unknown profile fails before any work
+    profile_overrides(args.profile)  # an unknown profile or rig fails before any work
+    check_rig(args.cameras)
     home = Path(args.chain_dir) / args.run_name
     home.mkdir(parents=True, exist_ok=True)
     path = home / "chain.json"
@@ -246,7 +249,7 @@ def main(argv=None):
 
     # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
     sets = [x for o in args.overrides for x in ("--set", o)]
-    model = ["--profile", args.profile, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
+    model = ["--profile", args.profile, "--cameras", args.cameras, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
              "--cache-dir", args.cache_dir, *sets]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
             "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]
@@ -254,7 +257,7 @@ def main(argv=None):
 
     # ---- 1. demonstrations -------------------------------------------------------------------
     layout = bc_curriculum.parse_args(["--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
-                                       "--demo-dir", args.demo_dir])
+                                       "--demo-dir", args.demo_dir, "--cameras", args.cameras])
     root = bc_curriculum.dataset_root(layout, args.env_id)  # the training recipe's dataset path
     timed("1 demonstrations", lambda: collect_demos(root, args.env_id, args.demos,
                                                     num_subtasks=[int(k) for k in args.demo_subtasks.split(",")],

@@ -425,7 +425,6 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     ("token2d", "ghost bank"),  # PutBack's goal pointer points at the 3D memory's ghost bank
     ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
     ("fixed_eta", "geometric"),  # so is every rung of the eta ladder, which names the learned write
-    ("two_view", "--cameras"),  # chain.py takes only --set overrides
 ])
 def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, variant, match):
     recipe = load_recipe()
@@ -433,6 +432,18 @@ def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, v
     with pytest.raises(SystemExit, match=match):
         recipe.main(_chain_argv(tmp_path, "--variants", f"full,{variant}"), train_cell=fake)
     assert fake.calls == []
+
+
+def test_chain_budget_runs_two_views_as_a_chain_of_its_own_and_refuses_flags_chain_py_lacks(tmp_path, monkeypatch):
+    recipe = load_recipe()
+    fake = FakeChain(recipe.load_chain())
+    recipe.main(_chain_argv(tmp_path, "--variants", "full,two_view", "--tasks", HB), train_cell=fake)
+    by = {a.run_name.split(ab.SEP)[0]: a for a in fake.calls}
+    assert set(by) == {"full", "two_view"}  # another rig: another run (its demonstrations too)
+    assert by["two_view"].cameras == "two_view" and by["full"].cameras == "three_view"
+    monkeypatch.setitem(ab.VARIANTS, "long_bc", ["--pretrain-iterations", "9"])
+    with pytest.raises(SystemExit, match="--pretrain-iterations"):  # a bc_curriculum flag chain.py does not take
+        recipe.main(_chain_argv(tmp_path, "--variants", "full,long_bc", "--tasks", HB), train_cell=fake)
 
 
 def test_chain_budget_runs_the_eta_ladder_and_the_2d_memory_on_hiddenbin_and_refuses_a_gate_the_geometric_write_ignores(tmp_path):

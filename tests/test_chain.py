@@ -98,10 +98,11 @@ def test_a_learned_write_gets_its_writer_fitted_alone_before_the_cue(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_2d_token_memory_gets_its_read_fitted_in_the_sequence_stage(tmp_path):
+def test_a_2d_token_memory_gets_its_read_fitted_in_the_sequence_stage_and_every_stage_uses_the_chains_rig(tmp_path):
     import chain
     import torch
 
+    from gm_rl.ablation import TOKEN2D
     from gm_rl.modules.token_memory import TokenMemory
     from gm_rl.policy import load_policy
 
@@ -109,8 +110,8 @@ def test_a_2d_token_memory_gets_its_read_fitted_in_the_sequence_stage(tmp_path):
             "--dagger-rounds", "1", "--dagger-episodes", "1", "--dagger-subtasks", "2", "--dagger-iterations", "2",
             "--dagger-workers", "1", "--cue-iterations", "1", "--colour-iterations", "0", "--eval-episodes", "1",
             "--eval-subtasks", "2", "--eval-workers", "1", "--steps-per-subtask", "10", "--no-eval-memory-off",
-            *[x for o in ("policy.memory_type=token2d", "policy.pointer_goal_memory=False",
-                          "policy.lambda_goal_memory_colour=0.0") for x in ("--set", o)],
+            "--cameras", "two_view", *TOKEN2D,
+            "--dagger-dir", str(tmp_path / "dagger"),
             "--demo-dir", str(tmp_path / "demos"), "--out", str(tmp_path / "runs"), "--chain-dir", str(tmp_path / "chain"),
             "--cache-dir", str(tmp_path / "cache")]
     record = chain.main(argv)
@@ -124,6 +125,12 @@ def test_a_2d_token_memory_gets_its_read_fitted_in_the_sequence_stage(tmp_path):
     moved = {int(k.split(".")[1]) for k in bc if bc[k].is_floating_point() and not torch.equal(bc[k], fitted[k])}
     assert moved == {index}  # only the bank's read was fitted
     assert record["evals"][0]["episodes"] == 1
+    # the rig (ablation's two_view) reached the demonstrations, every training stage and DAgger's rollouts
+    assert [p.name for p in (tmp_path / "demos").iterdir()] == ["GM-HiddenBin-v1_two_view_64_k2"]
+    for run in ("t2_bc", "t2_dag_r0", "t2_cue"):
+        assert json.loads((tmp_path / "runs" / run / "config.json").read_text())["args"]["cameras"] == "two_view"
+    rollouts = json.loads((tmp_path / "dagger" / "t2_dag" / "round_0" / "dataset.json").read_text())
+    assert rollouts["config"]["cameras"] == "two_view"
 
 
 def test_chain_table_names_the_chains_own_arguments():
