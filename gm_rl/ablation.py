@@ -137,15 +137,20 @@ def cell_done(run_dir, keys) -> bool:
 
 def cell_results(cell: dict, run_dir) -> list[dict]:
     """Long-format rows (one per horizon) of a finished cell: variant, task, horizon, seed,
-    success (0..1), episodes. Horizons missing from eval.json are left out."""
+    success (0..1), episodes, and how the failed episodes ended where eval.json says
+    (``recipes/evaluate.py``'s outcomes; else None): failed_early (a failure condition of the task
+    ended the episode, e.g. HiddenBin's touch on the wrong lid) and timed_out (the step limit).
+    Horizons missing from eval.json are left out."""
     results = read_eval(run_dir) or {}
     rows = []
     for h, key in zip(cell["horizons"], cell["keys"]):
         if key in results and "success_rate" in results[key]:
             episodes = results[key].get("episodes", [])  # bc_curriculum: the list; recipes/chain.py: a count
+            ends = results[key].get("outcomes") or {}
             rows.append(dict(variant=cell["variant"], task=cell["task"], horizon=int(h), seed=int(cell["seed"]),
                              success=float(results[key]["success_rate"]),
-                             episodes=episodes if isinstance(episodes, int) else len(episodes)))
+                             episodes=episodes if isinstance(episodes, int) else len(episodes),
+                             failed_early=ends.get("failed early"), timed_out=ends.get("timed out")))
     return rows
 
 
@@ -158,17 +163,21 @@ def summarise(results: list[dict]) -> list[dict]:
     """Mean and std (population, over seeds) of the success rate per variant x task x horizon.
 
     ``results``: long-format rows (``cell_results``). Returns rows with variant, task, horizon,
-    mean, std (0..1), seeds (the count) and episodes (total), in first-seen order of
-    (variant, task, horizon)."""
+    mean, std (0..1), seeds (the count), episodes and successes (totals), and failed_early /
+    timed_out summed over the ``ended_seeds`` seeds whose rows say how their failures ended, in
+    first-seen order of (variant, task, horizon)."""
     groups: dict[tuple, list[dict]] = {}
     for r in results:
         groups.setdefault((r["variant"], r["task"], int(r["horizon"])), []).append(r)
     rows = []
     for (variant, task, horizon), rs in groups.items():
         mean, std = _mean_std([float(r["success"]) for r in rs])
+        ended = [r for r in rs if r.get("failed_early") is not None and r.get("timed_out") is not None]
         rows.append(dict(variant=variant, task=task, horizon=horizon, mean=mean, std=std, seeds=len(rs),
                          episodes=sum(int(r.get("episodes", 0)) for r in rs),
-                         successes=sum(round(float(r["success"]) * int(r.get("episodes", 0))) for r in rs)))
+                         successes=sum(round(float(r["success"]) * int(r.get("episodes", 0))) for r in rs),
+                         ended_seeds=len(ended), failed_early=sum(int(r["failed_early"]) for r in ended),
+                         timed_out=sum(int(r["timed_out"]) for r in ended)))
     return rows
 
 
@@ -266,6 +275,30 @@ def markdown_table(rows: list[dict], *, columns=None, budget: str | None = None,
     return f"{budget}\n\n{table}\n" if budget else table + "\n"
 
 
+def failure_table(rows: list[dict], *, columns, variants) -> str:
+    """How the failed episodes ended, in markdown: rows = ``variants`` that have any such count,
+    columns = ``columns`` [(task, horizon)], cells "early / timed out" (episodes, summed over the seeds
+    that recorded them; "(n of m seeds)" when fewer seeds did than have a success rate), "–" where
+    none did. ``rows``: ``summarise``'s. Where a failure condition needs the memory (HiddenBin's
+    wrong lid), its share says what the success rate alone does not."""
+    by = {(r["variant"], r["task"], int(r["horizon"])): r for r in rows}
+    shown = [v for v in variants if any(by.get((v, t, h), {}).get("ended_seeds") for t, h in columns)]
+    if not shown:
+        return ""
+
+    def cell(v, t, h):
+        r = by.get((v, t, h))
+        if not r or not r.get("ended_seeds"):
+            return "–"
+        part = f" ({r['ended_seeds']} of {r['seeds']} seeds)" if r["ended_seeds"] < r["seeds"] else ""
+        return f"{r['failed_early']} / {r['timed_out']}{part}"
+
+    header = ["configuration", *[f"{_short(t)} k={h}" for t, h in columns]]
+    lines = [f"| {' | '.join(header)} |", "|" + "---|" * len(header)]
+    lines += [f"| `{v}` | {' | '.join(cell(v, t, h) for t, h in columns)} |" for v in shown]
+    return "\n".join(lines) + "\n"
+
+
 def write_csv(path, rows: list[dict]) -> None:
     """Rows (dicts; the union of their keys, first-seen order) to ``path`` atomically."""
     path = Path(path)
@@ -282,12 +315,14 @@ def write_csv(path, rows: list[dict]) -> None:
 # The committed record of finished cells (docs/ablation_results.csv): runs live on one machine, the
 # record travels with the repository, so a table written on a fresh machine keeps the earlier cells.
 RECORD_FIELDS = ("budget", "variant", "run", "task", "horizon", "seed", "success", "successes", "episodes",
-                 "wall_min", "written")
+                 "wall_min", "written", "failed_early", "timed_out")
+OPTIONAL_FIELDS = ("wall_min", "failed_early", "timed_out")  # empty in rows recorded before they existed
 
 
 def read_record(path) -> list[dict]:
     """The rows of a results record (``RECORD_FIELDS``; ``[]`` if the file does not exist), typed:
-    horizon, seed, successes, episodes int; success, wall_min float (wall_min may be None).
+    horizon, seed, successes, episodes, failed_early, timed_out int; success, wall_min float (each
+    of ``OPTIONAL_FIELDS`` may be None), in ``RECORD_FIELDS`` order.
     Raises ValueError naming the file, the row and the missing field or the bad value."""
     path = Path(path)
     if not path.exists():
@@ -295,16 +330,18 @@ def read_record(path) -> list[dict]:
     rows = []
     with open(path, newline="") as f:
         for i, raw in enumerate(csv.DictReader(f), start=2):  # line 1 is the header
-            missing = [k for k in RECORD_FIELDS if k != "wall_min" and not raw.get(k)]
+            missing = [k for k in RECORD_FIELDS if k not in OPTIONAL_FIELDS and not raw.get(k)]
             if missing:
                 raise ValueError(f"{path}, line {i}: missing {missing} (expected the fields {list(RECORD_FIELDS)})")
             try:
-                row = dict(raw, horizon=int(raw["horizon"]), seed=int(raw["seed"]), success=float(raw["success"]),
+                row = dict({k: raw.get(k) or None for k in RECORD_FIELDS}, **{k: v for k, v in raw.items() if k not in RECORD_FIELDS},
+                           horizon=int(raw["horizon"]), seed=int(raw["seed"]), success=float(raw["success"]),
                            successes=int(raw["successes"]), episodes=int(raw["episodes"]),
-                           wall_min=float(raw["wall_min"]) if raw.get("wall_min") else None)
+                           wall_min=float(raw["wall_min"]) if raw.get("wall_min") else None,
+                           **{k: int(raw[k]) if raw.get(k) else None for k in ("failed_early", "timed_out")})
             except ValueError as err:
-                raise ValueError(f"{path}, line {i}: {err} (horizon, seed, successes, episodes are integers; "
-                                 "success in 0..1)") from None
+                raise ValueError(f"{path}, line {i}: {err} (horizon, seed, successes, episodes, failed_early, timed_out "
+                                 "are integers; success in 0..1)") from None
             if not 0.0 <= row["success"] <= 1.0:
                 raise ValueError(f"{path}, line {i}: success={row['success']}, expected a rate in 0..1")
             rows.append(row)
@@ -321,8 +358,8 @@ def merge_record(record: list[dict], results: list[dict]) -> list[dict]:
     a result replaces the recorded row of the same budget, variant, task, horizon and seed; recorded
     rows this machine has no result for are kept (their runs were on another machine); a result equal
     to its recorded row (success and episodes) keeps the row's ``written`` date. Order: the record's
-    rows first (replaced in place), then new ones."""
-    new = {record_key(r): r for r in results}
+    rows first (replaced in place), then new ones; fields in ``RECORD_FIELDS`` order."""
+    new = {record_key(r): {k: r.get(k) for k in RECORD_FIELDS} for r in results}
 
     def updated(old: dict) -> dict:
         r = new.pop(record_key(old), None)

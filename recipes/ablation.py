@@ -123,6 +123,10 @@ CHAIN_TASKS: dict[str, list[str]] = {
 # The learned write's fields: a variant changing them trains nothing different under the geometric write
 LEARNED_WRITE_FIELDS = ("memory.eta_mode", "memory.fixed_eta", "memory.soft_existence", "memory.visibility_aware",
                         "memory.displacement")
+# what ends a task's episode early (evaluate.py's "failed early"), for the failure table's reader
+FAILURE_NOTE = ("Early: a failure condition of the task ended the episode (`GM-HiddenBin-v1`: the cube put in the "
+                "other bin, or a touch on the wrong lid, the guess a policy without memory makes; `GM-PutBack-v1`: a "
+                "cube dropped off the table).")
 # the variants' flags recipes/chain.py takes as bc_curriculum does (a rig: chain.py passes it to every stage)
 CHAIN_VARIANT_FLAGS = ("--set", "--cameras")
 CELL_FLAGS = ("--run-name", "--env-ids", "--env-id", "--seed", "--eval-subtasks", "--out", "--chain-dir",
@@ -327,7 +331,8 @@ def record_rows(args: Args, grid: list[dict]) -> list[dict]:
             rows.append(dict(budget=args.budget, variant=r["variant"], run=c["run_variant"], task=r["task"],
                              horizon=r["horizon"], seed=r["seed"], success=r["success"],
                              successes=round(r["success"] * r["episodes"]), episodes=r["episodes"],
-                             wall_min=None if wall is None else round(wall, 1), written=stamp))
+                             wall_min=None if wall is None else round(wall, 1), written=stamp,
+                             failed_early=r["failed_early"], timed_out=r["timed_out"]))
     return rows
 
 
@@ -405,9 +410,12 @@ def write_outputs(args: Args, grid: list[dict], failed=(), command: str | None =
     columns = [(t, h) for t in tasks for h in sorted({*(grid[0]["horizons"] if t in grid_tasks else []),
                                                       *(int(r["horizon"]) for r in results if r["task"] == t)})]
     shown = {c["variant"] for c in grid} | {r["variant"] for r in results}
+    variants = [v for v in ab.VARIANTS if v in shown]
     table = ab.markdown_table(rows, columns=columns, budget=budget_line(args, grid, bc, carried, tasks),
-                              failed=sorted({(c["variant"], c["task"]) for c in failed}),
-                              variants=[v for v in ab.VARIANTS if v in shown])
+                              failed=sorted({(c["variant"], c["task"]) for c in failed}), variants=variants)
+    ends = ab.failure_table(rows, columns=columns, variants=variants)
+    if ends:
+        table += f"\nHow the failed episodes ended, early / at the step limit (episodes, summed over seeds). {FAILURE_NOTE}\n\n{ends}"
     from gm_rl.plots import plot_success_by_horizon  # (matplotlib: only once there is something to draw)
 
     out.mkdir(parents=True, exist_ok=True)

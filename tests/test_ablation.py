@@ -81,6 +81,26 @@ def test_summarise_mean_std_over_seeds():
     assert (full2["seeds"], full2["episodes"], full2["successes"]) == (3, 30, 5 + 6 + 7)
 
 
+def test_failure_counts_are_read_summed_over_the_seeds_that_recorded_them_and_tabled(tmp_path):
+    cell = ab.cells(["no_memory"], [HB], [2, 3], [1])[0]
+    (tmp_path / "eval.json").write_text(json.dumps({  # recipes/chain.py's eval.json: evaluate.py's outcomes
+        f"{HB}/2": {"success_rate": 0.92, "episodes": 50, "outcomes": {"succeeded": 46, "failed early": 3, "timed out": 1}},
+        f"{HB}/3": {"success_rate": 0.46, "episodes": 50}}))  # a run from before outcomes were kept
+    two, three = ab.cell_results(cell, tmp_path)
+    assert (two["failed_early"], two["timed_out"]) == (3, 1) and three["failed_early"] is None
+    seed0 = dict(two, seed=0, success=0.64, failed_early=4, timed_out=14)
+    rows = ab.summarise([two, seed0, three, dict(three, seed=0)])
+    r2, r3 = rows
+    assert (r2["ended_seeds"], r2["failed_early"], r2["timed_out"]) == (2, 7, 15) and r3["ended_seeds"] == 0
+    table = ab.failure_table(rows, columns=[(HB, 2), (HB, 3)], variants=["no_memory", "full"])
+    assert table.splitlines()[0] == "| configuration | HiddenBin k=2 | HiddenBin k=3 |"
+    assert table.splitlines()[2] == "| `no_memory` | 7 / 15 | – |"  # `full` has no counts: no row
+    assert len(table.splitlines()) == 3
+    one = ab.summarise([two, dict(seed0, failed_early=None, timed_out=None)])
+    assert "3 / 1 (1 of 2 seeds)" in ab.failure_table(one, columns=[(HB, 2)], variants=["no_memory"])
+    assert ab.failure_table(ab.summarise([three]), columns=[(HB, 3)], variants=["no_memory"]) == ""
+
+
 def test_wilson_interval():
     lo, hi = ab.wilson_interval(0, 50)
     assert lo == 0.0 and hi == pytest.approx(0.0713, abs=1e-4)  # not empty at 0 successes
@@ -177,7 +197,8 @@ def test_write_csv_and_results_block(tmp_path):
 
 def _record_row(variant, horizon, success, episodes=10, written="2026-01-01", **kw):
     return dict(dict(budget="smoke", variant=variant, run=variant, task=HB, horizon=horizon, seed=0, success=success,
-                     successes=round(success * episodes), episodes=episodes, wall_min=None, written=written), **kw)
+                     successes=round(success * episodes), episodes=episodes, wall_min=None, written=written,
+                     failed_early=None, timed_out=None), **kw)
 
 
 def test_results_record_roundtrip_merge_and_errors(tmp_path):
@@ -185,7 +206,14 @@ def test_results_record_roundtrip_merge_and_errors(tmp_path):
     assert ab.read_record(path) == []
     old = [_record_row("full", 2, 0.5), _record_row("full", 5, 0.2), _record_row("full", 2, 0.9, budget="cpu")]
     ab.write_csv(path, old)
-    assert ab.read_record(path) == old  # typed back: ints, floats, a blank wall time as None
+    assert ab.read_record(path) == old  # typed back: ints, floats, a blank wall time and failure counts as None
+    ended = [_record_row("full", 3, 0.4, failed_early=4, timed_out=2, wall_min=61.5)]
+    ab.write_csv(tmp_path / "ended.csv", ended)
+    assert ab.read_record(tmp_path / "ended.csv") == ended
+    before = tmp_path / "before.csv"  # a record written before the failure counts existed
+    before.write_text("budget,variant,run,task,horizon,seed,success,successes,episodes,wall_min,written\n"
+                      f"smoke,full,full,{HB},2,0,0.5,5,10,,2026-01-01\n")
+    assert ab.read_record(before) == old[:1]
     merged = ab.merge_record(ab.read_record(path), [_record_row("full", 2, 0.5, written="2026-02-02"),
                                                    _record_row("full", 5, 0.4, written="2026-02-02"),
                                                    _record_row("no_memory", 2, 0.1, written="2026-02-02")])
@@ -394,7 +422,8 @@ class FakeChain:
         self.calls.append(a)
         on = ["policy.pointer_filter=0.8"]
         record = dict(evals=[dict(num_subtasks=int(k), overrides=on, sha256="x", success_rate=0.5 + 0.1 * int(k),
-                                  episodes=a.eval_episodes, outcomes={}) for k in a.eval_subtasks.split(",")])
+                                  episodes=a.eval_episodes, outcomes={"failed early": int(k), "timed out": 1})
+                             for k in a.eval_subtasks.split(",")])
         (home / "eval.json").write_text(json.dumps(self.chain.eval_summary(a.env_id, record, "x", on)))
         (home / "chain.json").write_text(json.dumps(dict(record, seconds={"2 behaviour cloning": 600.0})))
 
@@ -416,6 +445,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     table = (tmp_path / "abl" / "table.md").read_text()
     assert table.startswith("Budget `chain`") and "profile `putback`" in table and "PutBack k=3" in table
     assert "`unified`" in table and "Cells finished on this machine: 3/3 (2 runs, 20.0 min" in table  # chain.json's minutes
+    assert "How the failed episodes ended" in table and "| `unified` | 2 / 1 | 3 / 1 |" in table  # evaluate.py's outcomes
     fake.calls.clear()
     recipe.main(_chain_argv(tmp_path), train_cell=fake)
     assert fake.calls == []  # finished cells are never recomputed
@@ -477,13 +507,14 @@ def test_chain_eval_summary_keeps_the_current_checkpoints_memory_on_rows():
     chain = recipe.load_chain()
     on = ["policy.pointer_filter=0.8"]
     record = dict(evals=[dict(num_subtasks=2, overrides=on, sha256="old", success_rate=0.1, episodes=5),
-                         dict(num_subtasks=2, overrides=on, sha256="new", success_rate=0.9, episodes=50),
+                         dict(num_subtasks=2, overrides=on, sha256="new", success_rate=0.9, episodes=50,
+                              outcomes={"succeeded": 45, "failed early": 2, "timed out": 3}),
                          dict(num_subtasks=2, overrides=on + ["policy.memory=False"], sha256="new", success_rate=0.0,
                               episodes=50)])
     out = chain.eval_summary(PB, record, "new", on)
     assert list(out) == [f"{PB}/2"] and out[f"{PB}/2"]["success_rate"] == 0.9 and out[f"{PB}/2"]["episodes"] == 50
     assert ab.cell_results(dict(variant="full", task=PB, seed=0, horizons=(2,), keys=[f"{PB}/2"]), _write(out)) == \
-        [dict(variant="full", task=PB, horizon=2, seed=0, success=0.9, episodes=50)]
+        [dict(variant="full", task=PB, horizon=2, seed=0, success=0.9, episodes=50, failed_early=2, timed_out=3)]
 
 
 def _write(results) -> Path:
