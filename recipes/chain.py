@@ -67,7 +67,7 @@ class Args:
     demos: int = 240
     demo_subtasks: str = "2,3,3,4,5"
     demo_workers: int = 2
-    cameras: str = "three_view"  # camera rig (envs/rigs.py) of the demonstrations and every training stage; DAgger's rollouts and the evaluations take the checkpoint's
+    cameras: str = "three_view"  # camera rig (envs/rigs.py) of the demonstrations and training; rollouts and evaluations take the checkpoint's
     bc_iterations: int = 1500  # single steps from scratch
     bc_lr: float = 1e-3
     dagger_rounds: int = 3
@@ -249,8 +249,8 @@ def main(argv=None):
 
     # the training recipe's flags: the model (dagger.py passes these on to its training runs) and the data
     sets = [x for o in args.overrides for x in ("--set", o)]
-    model = ["--profile", args.profile, "--cameras", args.cameras, "--relabel", "--wandb" if args.wandb else "--no-wandb", "--seed", str(args.seed),
-             "--cache-dir", args.cache_dir, *sets]
+    model = ["--profile", args.profile, "--cameras", args.cameras, "--relabel", "--wandb" if args.wandb else "--no-wandb",
+             "--seed", str(args.seed), "--cache-dir", args.cache_dir, *sets]
     data = ["--env-ids", args.env_id, "--no-collect", "--demos", str(args.demos), "--demo-subtasks", args.demo_subtasks,
             "--demo-dir", args.demo_dir, "--out", args.out, "--eval-episodes", "0", *model]
     run = Path(args.out)
