@@ -4,7 +4,8 @@
     bash scripts/gm python recipes/chain.py --run-name hb_chain_b --dagger-rounds 4 --eval-episodes 30
 
 Top to bottom, each stage resumable (a finished stage is skipped, a killed one resumes):
-(1) collect ``--demos`` scripted-expert demonstrations (``gm_rl.data.collect_demos``);
+(1) collect ``--demos`` scripted-expert demonstrations (``gm_rl.data.collect_demos``) with the
+    ``--cameras`` rig, which every later stage keeps (a checkpoint records it);
 (2) behaviour cloning from scratch: ``--bc-iterations`` single steps (``recipes/bc_curriculum.py``,
     run ``<run-name>_bc``);
 (3) ``--dagger-rounds`` DAgger rounds on it (``recipes/dagger.py``, runs ``<run-name>_dag_r<i>``):
