@@ -317,6 +317,8 @@ def write_csv(path, rows: list[dict]) -> None:
 RECORD_FIELDS = ("budget", "variant", "run", "task", "horizon", "seed", "success", "successes", "episodes",
                  "wall_min", "written", "failed_early", "timed_out")
 OPTIONAL_FIELDS = ("wall_min", "failed_early", "timed_out")  # empty in rows recorded before they existed
+INT_FIELDS = ("horizon", "seed", "successes", "episodes", "failed_early", "timed_out")
+FLOAT_FIELDS = ("success", "wall_min")
 
 
 def read_record(path) -> list[dict]:
@@ -333,12 +335,11 @@ def read_record(path) -> list[dict]:
             missing = [k for k in RECORD_FIELDS if k not in OPTIONAL_FIELDS and not raw.get(k)]
             if missing:
                 raise ValueError(f"{path}, line {i}: missing {missing} (expected the fields {list(RECORD_FIELDS)})")
+            row = {k: raw.get(k) or None for k in RECORD_FIELDS}  # RECORD_FIELDS order; "" -> None
+            row.update({k: v for k, v in raw.items() if k not in RECORD_FIELDS})  # columns beyond them are kept
             try:
-                row = dict({k: raw.get(k) or None for k in RECORD_FIELDS}, **{k: v for k, v in raw.items() if k not in RECORD_FIELDS},
-                           horizon=int(raw["horizon"]), seed=int(raw["seed"]), success=float(raw["success"]),
-                           successes=int(raw["successes"]), episodes=int(raw["episodes"]),
-                           wall_min=float(raw["wall_min"]) if raw.get("wall_min") else None,
-                           **{k: int(raw[k]) if raw.get(k) else None for k in ("failed_early", "timed_out")})
+                for fields, kind in ((INT_FIELDS, int), (FLOAT_FIELDS, float)):
+                    row.update({k: kind(row[k]) for k in fields if row[k] is not None})
             except ValueError as err:
                 raise ValueError(f"{path}, line {i}: {err} (horizon, seed, successes, episodes, failed_early, timed_out "
                                  "are integers; success in 0..1)") from None
