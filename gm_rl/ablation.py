@@ -341,8 +341,7 @@ def read_record(path) -> list[dict]:
                 for fields, kind in ((INT_FIELDS, int), (FLOAT_FIELDS, float)):
                     row.update({k: kind(row[k]) for k in fields if row[k] is not None})
             except ValueError as err:
-                raise ValueError(f"{path}, line {i}: {err} (horizon, seed, successes, episodes, failed_early, timed_out "
-                                 "are integers; success in 0..1)") from None
+                raise ValueError(f"{path}, line {i}: {err} ({', '.join(INT_FIELDS)} are integers; success in 0..1)") from None
             if not 0.0 <= row["success"] <= 1.0:
                 raise ValueError(f"{path}, line {i}: success={row['success']}, expected a rate in 0..1")
             rows.append(row)
