@@ -55,7 +55,9 @@ class MemoryConfig:
     insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
     write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
     #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured
-    novelty_radius: float = 0.03  # metres, geometric: a live Gaussian is new without a memory one this close...
+    insert_rule: str = "learned"  # learned write's insertion (v): "learned": p_new of the insertion head | "novel":
+    #   the geometric write's novelty test (ops.novel_live), the rest of the write learned (diagnostic, beyond the paper)
+    novelty_radius: float = 0.03  # metres, geometric / novel insertion: a live Gaussian is new without a memory one this close...
     novelty_colour: float = 0.2  # ...whose rgb is within this distance
     carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of
     #   another colour this close to it, contradicts the slot (modules.memory_writer.contradicted_slots)
@@ -158,6 +160,8 @@ class PolicyConfig:
     pointer_ghosts: bool = False  # beyond the paper: the memory's ghost bank entries of a vanished colour are goal candidates too (TargetPointer; needs memory.ghost_capacity > 0)
     lambda_prior: float = 1.0  # weight of the prior's regression on the expert's next action (action_prior="pointer")
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
+    insert_weight: str = "token"  # L_insert's weights: "token" (each token alike) | "gaussian" (by its live Gaussians:
+    #   what a wrong decision costs the memory; unweighted, the table, one token of ~250 Gaussians, was inserted each step)
     insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)
     lambda_exist: float = 0.0  # beyond the paper: BCE of existence on whether a memory Gaussian is still on its body (losses.existence_loss)
     lambda_propose: float = 0.0  # beyond the paper: L_update on the write's eta = 1 proposal, bodies in view (losses.proposal_loss)
@@ -208,9 +212,11 @@ CHOICES = {
     "memory.eta_mode": ("mlp", "evidence"),
     "memory.displacement": ("centroid", "surface"),
     "memory.write_rule": ("learned", "geometric"),
+    "memory.insert_rule": ("learned", "novel"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),
+    "policy.insert_weight": ("token", "gaussian"),
     "policy.action_prior": ("none", "pointer"),
     "policy.prior_gripper": ("regress", "classify"),
     "policy.prior_form": ("linear", "primitives"),

@@ -119,7 +119,8 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
 
 
 def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torch.Tensor, obs_mask: torch.Tensor,
-                     memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5, robot: bool = False):
+                     memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5, robot: bool = False,
+                     by_gaussians: bool = False):
     """Which observation tokens the write should insert: those whose surface the memory does not hold
     where it is seen now.
 
@@ -134,6 +135,10 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     always stale); ``robot=True`` (``PolicyConfig.insert_robot_label``) labels them 0 instead: the arm's
     state is in the proprio, and left unlabelled the head kept inserting it, a third of the memory
     (session 15: a fitted writer inserted about 250 Gaussians a step and filled 1,024 slots in 3 steps).
+    With ``by_gaussians`` the weight is each labelled token's number of live Gaussians (float), so the
+    loss counts what a wrong decision writes into the memory (``PolicyConfig.insert_weight="gaussian"``):
+    with one weight per token, the table (one token of about half the live Gaussians) was re-inserted
+    at every step and filled the memory (session 40, ``recipes/memory_trace.py``).
     """
     n = obs_mask.shape[1]
     shifted = body_id + 1  # 0 robot, 1 background, k+1 object k
@@ -152,7 +157,8 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     label = (held < min_covered * size).to(live_mean.dtype)
     if robot:
         label = label.masked_fill(token_body == -1, 0.0)
-    return label, obs_mask.bool() & ((token_body >= 0) | robot) & (size > 0)
+    weight = obs_mask.bool() & ((token_body >= 0) | robot) & (size > 0)
+    return label, (weight * size if by_gaussians else weight)
 
 
 def insertion_loss(p_new: torch.Tensor, label: torch.Tensor, weight: torch.Tensor, parts: bool = False):

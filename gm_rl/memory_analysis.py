@@ -250,6 +250,74 @@ def per_body_errors(error: torch.Tensor, count: torch.Tensor, category: torch.Te
     return out
 
 
+# ---------------------------------------------------------------------------- pure: one body's Gaussians
+def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Which body each observation token stands for: group [B, M] (each live Gaussian's token, -1
+    none), body [B, M] (its label: -1 robot, 0 background, k body k) and optional valid [B, M] ->
+    [B, n] int64, the commonest label among the token's Gaussians (ties: the lowest; -2 where the
+    token holds none)."""
+    labels = int(body.max().clamp(min=0)) + 2 if body.numel() else 2  # robot, background, bodies 1..K
+    use = (group >= 0) & (body >= ROBOT) & (True if valid is None else valid.bool())
+    flat = group.long().clamp(min=0) * labels + (body.long() + 1).clamp(0, labels - 1)
+    counts = torch.zeros(group.shape[0], n * labels, device=group.device)
+    counts = counts.scatter_add_(1, flat * use, use.float()).view(-1, n, labels)
+    return torch.where(counts.sum(-1) > 0, counts.argmax(-1) - 1, torch.full(counts.shape[:2], -2, dtype=torch.long, device=group.device))
+
+
+def body_label(body_id: int, names: list) -> str:
+    """A body label as a name: the body's (``names[k - 1]``), "robot", "background", "none" (-2) or
+    "ghost" (-3, a ghost bank entry among a pointer's candidates)."""
+    return {-3: "ghost", -2: "none", -1: "robot", 0: "background"}.get(body_id) or names[body_id - 1]
+
+
+def body_slot_trace(read: TensorDictBase, committed: TensorDictBase, match: torch.Tensor, eta: torch.Tensor,
+                    body: int, body_pos: torch.Tensor, tcp_pos: torch.Tensor, pruned_slots: torch.Tensor,
+                    token_body: torch.Tensor) -> dict:
+    """What one write did to the memory Gaussians of one body, and where they are after it.
+
+    read, committed: the memory [B] before and after the write, with labels (``("label","body_id")``
+    [B, N]); match [B, N_o, N] (A_match of the write); eta [B, N] (the gate of ``read``'s slots); body:
+    the label to follow (k for the k-th task body); body_pos [B, 3] metres, its true centre; tcp_pos
+    [B, 3] metres; pruned_slots [B, N] bool, the slots this write pruned (``write_prunes``);
+    token_body [B, N_o] (``token_bodies``).
+
+    Returns a dict of [B] tensors: ``held`` (Gaussians of the body after the write), ``inserted``,
+    ``lost_pruned`` (freed by the existence rule), ``lost_evicted`` (gone otherwise: overwritten by an
+    insert into a full memory); ``to_body_cm`` / ``to_tcp_cm``, the distance from their centroid after
+    the write to the body's centre / the TCP (NaN when none is held); ``eta``, ``evidence`` (w_k) and
+    ``existence``, means over the body's slots in ``read`` (NaN when none); ``top_token_body``, the
+    body of the observation token that carries most of their matched mass (-2 when none), and
+    ``top_token_share``, its share of that mass.
+    """
+    from gm_rl.memory.ops import retired_slots
+
+    def mine(memory):
+        return memory.get("valid") & (memory.get(("label", "body_id")) == body)
+
+    before, after = mine(read), mine(committed)
+    lost = retired_slots(read, committed) & before
+    new = after & (~read.get("valid") | (committed.get("t_created") != read.get("t_created")))
+    nan = torch.full(before.shape[:1], float("nan"), device=eta.device)
+
+    def slot_mean(x, sel):
+        n = sel.sum(-1)
+        return torch.where(n > 0, (x * sel).sum(-1) / n.clamp(min=1), nan)
+
+    held = after.sum(-1)
+    centroid = (committed.get("mean") * after.unsqueeze(-1)).sum(-2) / held.clamp(min=1).unsqueeze(-1)
+    mass = (match * before.unsqueeze(-2)).sum(-1)  # [B, N_o]: each token's matched mass on the body's slots
+    top = mass.argmax(-1, keepdim=True)
+    total = mass.sum(-1)
+    return dict(
+        held=held, inserted=new.sum(-1), lost_pruned=(lost & pruned_slots).sum(-1), lost_evicted=(lost & ~pruned_slots).sum(-1),
+        to_body_cm=torch.where(held > 0, (centroid - body_pos).norm(dim=-1) * 100, nan),
+        to_tcp_cm=torch.where(held > 0, (centroid - tcp_pos).norm(dim=-1) * 100, nan),
+        eta=slot_mean(eta, before), evidence=slot_mean(match.sum(-2), before), existence=slot_mean(read.get("existence"), before),
+        top_token_body=torch.where(total > 0, token_body.gather(1, top).squeeze(1), torch.full_like(total, -2, dtype=torch.long)),
+        top_token_share=torch.where(total > 0, mass.gather(1, top).squeeze(1) / total.clamp(min=1e-12), nan),
+    )
+
+
 # ---------------------------------------------------------------------------- modules
 def body_names(env) -> list:
     """Names of the task bodies of a ``gm_rl.envs.make_env`` env, in ``("privileged","object_pose")``
@@ -385,6 +453,34 @@ class MemoryStream:
         return td, committed
 
 
+def write_prunes(memory_module, td: TensorDictBase, memory: TensorDictBase) -> torch.Tensor:
+    """The slots of ``memory`` [B] that the write of ``memory_module`` (the ``GaussianMemory`` that just
+    ran on ``td``) frees by its existence rule, recomputed from the functions the writer calls:
+    [B, N] bool. Learned write: ``ops.update_existence`` of the match evidence (visibility-aware where
+    configured) below theta_e, none without soft existence; geometric write: the carved slots
+    (``contradicted_slots``) whose existence falls below theta_e."""
+    from gm_rl.memory import ops
+    from gm_rl.modules.memory_writer import contradicted_slots, object_sizes_of_slots, visible_slots
+
+    mem = memory_module.cfg.memory
+    valid, existence = memory.get("valid"), memory.get("existence")
+    views = {k: td.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")}
+    if mem.write_rule == "geometric":
+        carved = contradicted_slots(memory.get("mean"), memory.get("color"), valid, *views.values(),
+                                    margin=mem.carve_margin, colour_tol=mem.novelty_colour)
+        existence = torch.where(carved, existence * mem.carve_decay, existence)
+    elif mem.soft_existence:
+        evidence = ops.match_evidence(td.get(("uma", "match"))) * object_sizes_of_slots(memory)
+        visible = None
+        if mem.visibility_aware:
+            visible = visible_slots(memory.get("mean"), valid, views["depth"], views["intrinsics"], views["cam2world"],
+                                    margin=mem.visibility_margin)
+        existence = ops.update_existence(existence, evidence, memory_module.writer.gamma, visibility_mask=visible, valid=valid)
+    else:
+        return torch.zeros_like(valid)
+    return valid & (existence.detach() < mem.existence_threshold)
+
+
 STEP_KEYS = ("eta", "body", "valid", "evidence", "inserted", "pruned", "size", "written", "error", "count",
              "pixels", "object_pose", "subtask", "subtask_done")
 
@@ -423,7 +519,8 @@ def stack_records(rows: list) -> dict:
     return {k: torch.cat([r[k] for r in rows]) for k in rows[0]}
 
 
-def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_steps=(), keep_frames: bool = False) -> dict:
+def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_steps=(), keep_frames: bool = False,
+                   observer=None) -> dict:
     """Replay one recorded episode [T] (a ``DemoDataset.episode``) through ``stream`` from an empty
     memory. Returns a dict of per-step tensors [T, ...]:
 
@@ -439,10 +536,13 @@ def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_step
     - with ``keep_frames``, ``frames``: the memory read at every step (``RENDER_KEYS`` and ``body``)
       and the first view's ``rgb``, ``intrinsics``, ``cam2world`` as [T, ...] tensors, the format of
       ``EpisodeRecorder`` (``gm_rl.plots.behaviour_figures`` renders them).
+    - with ``observer`` (a callable ``observer(t, td, memory, committed)``, called after each step's
+      write with the step's tensordict [1], the memory read and the memory committed), whatever it
+      returns, stacked: ``observed`` [T, ...] (dict of tensors when it returns dicts).
     """
     k = episode.get(("privileged", "object_pose")).shape[-2]
     memory = stream.empty(1)
-    rows, memories, frames = [], {}, []
+    rows, memories, frames, observed = [], {}, [], []
     keep = set(int(t) for t in render_steps)
     for t in range(episode.shape[0]):
         td, committed = stream.step(episode[t:t + 1], memory, t)
@@ -451,6 +551,8 @@ def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_step
         if keep_frames:
             frames.append(dict({key: memory.get(key).clone() for key in RENDER_KEYS}, body=memory.get(("label", "body_id")).clone()))
         rows.append(step_record(td, committed, k))
+        if observer is not None:
+            observed.append(observer(t, td, memory, committed))
         memory = committed
     out = stack_records(rows)
     if keep_frames:
@@ -459,6 +561,8 @@ def replay_episode(stream: MemoryStream, episode: TensorDictBase, *, render_step
                              cam2world=episode.get(("obs", "cam2world"))[:, 0].clone())
     if ("privileged", "target_pose") in episode.keys(True, True):
         out["target_pose"] = episode.get(("privileged", "target_pose")).float()
+    if observer is not None:
+        out["observed"] = stack_records(observed) if isinstance(observed[0], dict) else torch.cat(observed)
     out["memories"] = memories
     return out
 

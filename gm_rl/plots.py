@@ -180,6 +180,56 @@ def plot_memory_size(size, inserted, pruned, path: str, *, capacity: int | None 
     return path
 
 
+def plot_body_trace(series: dict, path: str, *, occluded=None, token_names: dict | None = None, events=(), title: str = "") -> str:
+    """One body's memory Gaussians through an episode (``gm_rl.memory_analysis.body_slot_trace``
+    stacked over steps: dict of arrays [T]): how many the memory holds, inserts, prunes and evicts;
+    their centroid's distance to the body and to the TCP; their mean eta, evidence and existence; and
+    the body of the observation token that carries most of their matched mass (``token_names``:
+    label -> name). ``occluded`` [T] bool: steps no camera sees the body (shaded)."""
+    import matplotlib.pyplot as plt
+
+    s = {k: np.asarray(v, dtype=float) for k, v in series.items()}
+    steps = np.arange(len(s["held"]))
+    fig, axes = plt.subplots(4, 1, figsize=(8, 8), sharex=True)
+    a, b, c, d = axes
+    a.plot(steps, s["held"], color="k", label="held")
+    a.bar(steps, s["inserted"], color="tab:green", width=1.0, label=f"inserted ({int(s['inserted'].sum())})")
+    a.bar(steps, -s["lost_pruned"], color="tab:red", width=1.0, label=f"pruned ({int(s['lost_pruned'].sum())})")
+    a.bar(steps, -s["lost_evicted"], bottom=-s["lost_pruned"], color="tab:purple", width=1.0,
+          label=f"evicted ({int(s['lost_evicted'].sum())})")
+    a.set_ylabel("Gaussians")
+    b.plot(steps, s["to_body_cm"], color="tab:blue", label="centroid to body")
+    b.plot(steps, s["to_tcp_cm"], color="tab:orange", label="centroid to TCP")
+    b.set_ylabel("cm")
+    for key, colour in (("eta", "tab:red"), ("evidence", "tab:green"), ("existence", "k")):
+        c.plot(steps, s[key], color=colour, label=key)
+    c.set_yscale("log")
+    c.set_ylabel("mean over its slots")
+    names = token_names or {}
+    top = s["top_token_body"]
+    labels = sorted(set(int(x) for x in top if x > -2))
+    ypos = {v: i for i, v in enumerate(labels)}
+    d.scatter(steps[top > -2], [ypos[int(x)] for x in top[top > -2]], c=s["top_token_share"][top > -2], cmap="viridis",
+              vmin=0, vmax=1, s=12)
+    d.set_yticks(range(len(labels)), [names.get(v, str(v)) for v in labels], fontsize=7)
+    d.set_ylabel("top matched token")
+    d.set_xlabel("step (shaded: no camera sees the body; dashed: sub-task completions; colour: its share of the mass)")
+    for ax in axes:
+        if occluded is not None:
+            occ = np.asarray(occluded, dtype=bool)
+            for t in steps[occ]:
+                ax.axvspan(t - 0.5, t + 0.5, color="0.9", lw=0, zorder=0)
+        for e in events:
+            ax.axvline(e, color="gray", lw=0.6, ls="--")
+        if ax is not d:
+            ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_image_grid(rows: list, path: str, *, row_labels=(), col_labels=(), title: str = "", scale: float = 1.6) -> str:
     """A grid of images: ``rows`` list of lists of [H, W, 3] uint8 or float [0, 1] images, with row
     and column labels (e.g. rgb / memory render / eta heatmap rows, one column per time)."""

@@ -19,6 +19,8 @@ From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
 (v)   p_new_j = sigma(MLP_ins(q_j^obs,(L)) - lambda * score_j), learnable lambda; live Gaussians of
       tokens with p_new > 0.5 are inserted (straight-through: inserted existence carries p_new's
       gradient, so the loss reaches the insertion head).
+      With ``MemoryConfig.insert_rule="novel"`` the geometric write's novelty test decides instead
+      (``insert_novel``; beyond the paper, a diagnostic: which part of a learned write fails).
 
 Beyond the paper (see DESIGN section 5): w_k is a share of softmax mass spread over all the
 Gaussians of a matched object, so log(w_k) is strongly negative even for well-matched entries
@@ -113,6 +115,7 @@ class MemoryWriter(nn.Module):
         check_choice("memory.eta_mode", mem.eta_mode)
         check_choice("memory.displacement", mem.displacement)
         check_choice("memory.write_rule", mem.write_rule)
+        check_choice("memory.insert_rule", mem.insert_rule)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -197,7 +200,10 @@ class MemoryWriter(nn.Module):
         else:
             score = match.amax(-1) * n_live
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
-        updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
+        if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
+            updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
+        else:
+            updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
         return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
 
@@ -230,24 +236,31 @@ class MemoryWriter(nn.Module):
         carved = memory.clone(False)
         carved.set("existence", torch.where(contradicted, existence * mem.carve_decay, existence))
         carved, pruned = ops.prune(carved, mem.existence_threshold)
-        group = live.get("group")
-        candidate = live.get("valid") & (group >= 0)
-        novel = ops.novel_live(live.get("mean"), live.get("color"), candidate, carved, mem.novelty_radius, mem.novelty_colour)
-        new = live.select("mean", "log_scale", "quat", "opacity", "color", "feature").clone(False)
-        new.set("object_id", group)
-        new.set("mask", novel)
-        new.set("existence", torch.full(group.shape, mem.init_existence, dtype=existence.dtype, device=existence.device))
-        if ("label", "body_id") in live.keys(True):
-            new.set("label", live.get("label"))
-        updated, inserted = ops.insert(carved, new, t, subtask, init_existence=mem.init_existence)
-        n_o = obs_mask.shape[-1]
-        tokens = group.clamp(min=0)
-        share = torch.zeros(group.shape[0], n_o, device=group.device).scatter_add_(1, tokens, novel.float())
-        size = torch.zeros_like(share).scatter_add_(1, tokens, candidate.float())
-        p_new = share / size.clamp(min=1) * obs_mask
+        updated, inserted, p_new = self.insert_novel(carved, live, obs_mask, t, subtask)
         eta = torch.zeros_like(existence)
         disp = torch.zeros_like(memory.get("mean"))
         return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
+
+    def insert_novel(self, memory, live, obs_mask, t, subtask):
+        """Insert the live Gaussians the memory lacks (``ops.novel_live``) at ``init_existence``: the
+        geometric write's insertion, and the learned write's with ``insert_rule="novel"``. Returns
+        (memory, inserted [B], p_new [B,N_o]: the share of each token's Gaussians inserted)."""
+        mem = self.mem
+        group = live.get("group")
+        candidate = live.get("valid") & (group >= 0)
+        novel = ops.novel_live(live.get("mean"), live.get("color"), candidate, memory, mem.novelty_radius, mem.novelty_colour)
+        new = live.select("mean", "log_scale", "quat", "opacity", "color", "feature").clone(False)
+        new.set("object_id", group)
+        new.set("mask", novel)
+        existence = memory.get("existence")
+        new.set("existence", torch.full(group.shape, mem.init_existence, dtype=existence.dtype, device=existence.device))
+        if ("label", "body_id") in live.keys(True):
+            new.set("label", live.get("label"))
+        updated, inserted = ops.insert(memory, new, t, subtask, init_existence=mem.init_existence)
+        tokens = group.clamp(min=0)
+        share = torch.zeros(group.shape[0], obs_mask.shape[-1], device=group.device).scatter_add_(1, tokens, novel.float())
+        size = torch.zeros_like(share).scatter_add_(1, tokens, candidate.float())
+        return updated, inserted, share / size.clamp(min=1) * obs_mask
 
     def insert_live(self, memory, live, p_new, t, subtask):
         """Insert live Gaussians of tokens with p_new > 0.5 (straight-through existence)."""

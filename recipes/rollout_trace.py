@@ -17,6 +17,8 @@ from pathlib import Path
 
 import torch
 
+from gm_rl.memory_analysis import body_label, token_bodies
+
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -31,19 +33,6 @@ def parse_args(argv=None):
     return p.parse_args(argv)
 
 
-def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int) -> torch.Tensor:
-    """Which body each object token stands for: group [B,M] (each live Gaussian's token, -1 none) and
-    body [B,M] (its ground-truth body id: 0 background, -1 robot, k object k-1) -> [B,n] int64, the
-    most common body id among each token's Gaussians (-2 where the token holds none)."""
-    out = torch.full((group.shape[0], n), -2, dtype=torch.int64)
-    for b in range(group.shape[0]):
-        for k in range(n):
-            ids = body[b][group[b] == k]
-            if ids.numel():
-                out[b, k] = torch.mode(ids.long()).values
-    return out
-
-
 GHOST = -3  # the "body" of a ghost bank entry among the candidates (TargetPointer(ghosts=True))
 
 
@@ -52,11 +41,6 @@ def pointed_bodies(attention: torch.Tensor, bodies: torch.Tensor) -> torch.Tenso
     ``token_bodies`` (then ``GHOST`` for any ghost entries) -> [B,P] int64 (-2 where the chosen token
     holds none)."""
     return bodies.gather(1, attention.argmax(-1))
-
-
-def body_label(body_id: int, names: list) -> str:
-    """A body id of ``pointed_bodies`` as a name: an object's, "robot", "background" or "none"."""
-    return {GHOST: "ghost", -2: "none", -1: "robot", 0: "background"}.get(body_id) or names[body_id - 1]
 
 
 def trace_episode(policy, env, expert, max_steps: int, every: int = 0) -> list:

@@ -164,6 +164,60 @@ def test_load_policy_weights_matches_modules_when_one_is_inserted():
     assert torch.equal(newer.module[0].module.d.weight, older.module[0].module.d.weight)
 
 
+# ---------------------------------------------------------------------------- one body's Gaussians
+def test_token_bodies_takes_the_commonest_valid_label_of_each_token():
+    group = torch.tensor([[0, 1, 1, 1, 2, -1, 2]])
+    body = torch.tensor([[0, 3, -1, 3, 2, 5, 4]])
+    valid = torch.tensor([[True, True, True, True, True, True, False]])
+    assert ma.token_bodies(group, body, 4).tolist() == [[0, 3, 2, -2]]  # token 2's tie: the lowest label
+    assert ma.token_bodies(group, body, 4, valid).tolist() == [[0, 3, 2, -2]]
+    assert ma.token_bodies(group, body, 4, valid & (body != 2)).tolist() == [[0, 3, -2, -2]]
+    assert [ma.body_label(i, ["a", "b", "cube"]) for i in (3, -3, -2, -1, 0)] == ["cube", "ghost", "none", "robot", "background"]
+
+
+def _labelled_memory(n, rows):
+    """A memory [1] with N = n slots; rows: {slot: (body_id, t_created, (x, y, z), existence)}."""
+    from gm_rl.memory.state import MemorySpec
+
+    memory = empty_memory(MemorySpec(capacity=n, feature_dim=4, label=True), 1)
+    for slot, (body, t, xyz, e) in rows.items():
+        memory["valid"][0, slot] = True
+        memory["label", "body_id"][0, slot] = body
+        memory["t_created"][0, slot] = t
+        memory["mean"][0, slot] = torch.tensor(xyz)
+        memory["existence"][0, slot] = e
+    return memory
+
+
+def test_body_slot_trace_splits_what_a_write_kept_pruned_evicted_and_inserted():
+    cube = 2
+    read = _labelled_memory(6, {0: (cube, 1, (0.0, 0.0, 0.0), 0.9), 1: (cube, 1, (0.1, 0.0, 0.0), 0.3),
+                                2: (cube, 2, (0.2, 0.0, 0.0), 0.5), 3: (0, 1, (1.0, 0.0, 0.0), 0.9),
+                                4: (cube, 3, (0.3, 0.0, 0.0), 0.1)})
+    committed = _labelled_memory(6, {0: (cube, 1, (0.5, 0.0, 0.0), 0.9), 2: (0, 7, (1.0, 1.0, 0.0), 0.9),
+                                     3: (0, 1, (1.0, 0.0, 0.0), 0.9), 4: (cube, 7, (0.5, 0.0, 0.0), 0.9),
+                                     5: (cube, 7, (0.5, 0.3, 0.0), 0.9)})
+    pruned = torch.tensor([[False, True, False, False, True, False]])  # slot 4 was pruned, then reused by an insert
+    match = torch.zeros(1, 2, 6)
+    match[0, 0, :3] = 0.2  # token 0 (the robot) holds 0.6 of the cube's mass, token 1 (background) 0.2
+    match[0, 1, 4] = 0.2
+    eta = torch.tensor([[0.4, 0.2, 0.0, 0.9, 0.4, 0.0]])
+    tokens = torch.tensor([[-1, 0]])
+    out = ma.body_slot_trace(read, committed, match, eta, cube, torch.tensor([[0.5, 0.1, 0.0]]),
+                             torch.tensor([[0.5, 0.1, 0.3]]), pruned, tokens)
+    got = {k: v.tolist()[0] for k, v in out.items()}
+    assert (got["held"], got["inserted"], got["lost_pruned"], got["lost_evicted"]) == (3, 2, 2, 1)
+    assert got["held"] == 4 - got["lost_pruned"] - got["lost_evicted"] + got["inserted"]  # nothing else changes the count
+    assert got["to_body_cm"] == pytest.approx(0.0, abs=1e-4) and got["to_tcp_cm"] == pytest.approx(30.0, abs=1e-3)
+    assert got["eta"] == pytest.approx(0.25) and got["evidence"] == pytest.approx(0.2)
+    assert got["existence"] == pytest.approx((0.9 + 0.3 + 0.5 + 0.1) / 4)
+    assert got["top_token_body"] == -1 and got["top_token_share"] == pytest.approx(0.75)
+    # nothing of the body in the memory: no counts, NaN places, no token
+    empty = ma.body_slot_trace(read, committed, match, eta, 7, torch.zeros(1, 3), torch.zeros(1, 3), pruned, tokens)
+    assert empty["held"].item() == 0 and math.isnan(empty["to_body_cm"].item()) and math.isnan(empty["eta"].item())
+    assert empty["top_token_body"].item() == -2
+
+
 # ---------------------------------------------------------------------------- replay stream
 def synthetic_episode(steps=4, size=24):
     """A [T] demo-like episode: a box (body 1) sliding 4 cm per step along x under two cameras."""
@@ -222,6 +276,35 @@ def test_behaviour_figures_from_a_replay_with_frames(frozen_memory_policy, tmp_p
                                   render_times=3, scale=1)
     assert sorted(out["paths"]) == ["eta_distribution", "eta_over_time", "memory_size", "renders"]
     assert all(os.path.getsize(p) > 1000 for p in out["paths"].values()) and out["render_steps"] == [0, 1, 2]
+
+
+def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tmp_path):
+    """recipes/memory_trace.py's observer on the sliding box: the write's own prune count is what
+    ``write_prunes`` recomputes, the count of the box's Gaussians is conserved step to step, and the
+    figure is drawn."""
+    from gm_rl import plots
+    from recipes.memory_trace import SERIES, tracer
+
+    stream = ma.MemoryStream(frozen_memory_policy, seed=0)
+    trace = tracer(stream, 1)
+    checks = []
+
+    def observe(t, td, memory, committed):
+        checks.append((int(ma.write_prunes(stream.modules[-1], td, memory).sum()), int(td.get(("uma", "pruned")).sum())))
+        return trace(t, td, memory, committed)
+
+    rec = ma.replay_episode(stream, synthetic_episode(), observer=observe)
+    got = rec["observed"]
+    assert set(got) == set(SERIES) and got["held"].shape == (4,)
+    assert all(a == b for a, b in checks)
+    assert torch.equal(got["held"], rec["count"][:, 1])  # the box's Gaussians after each write
+    before = torch.cat([torch.zeros(1, dtype=got["held"].dtype), got["held"][:-1]])
+    assert torch.equal(got["held"], before + got["inserted"] - got["lost_pruned"] - got["lost_evicted"])
+    assert torch.isnan(got["to_tcp_cm"]).all()  # the synthetic recording has no TCP
+    assert (got["to_body_cm"][got["held"] > 0] >= 0).all()
+    path = plots.plot_body_trace({k: v.numpy() for k, v in got.items()}, str(tmp_path / "trace.png"),
+                                 occluded=torch.tensor([False, False, True, True]).numpy(), token_names={1: "box"})
+    assert os.path.getsize(path) > 1000
 
 
 def test_with_labeler_inserts_after_the_encoder(frozen_memory_policy):
@@ -355,6 +438,17 @@ def test_geometric_memory_keeps_the_hidden_cube_where_it_rests(tmp_path):
     out = probe.main([str(tmp_path / "demos"), "--episodes", "1", "--sharpness", "20",
                       "--set", "memory.write_rule=geometric", "--set", "memory.capacity=4096"])
     assert out["total"] >= 3 and out["right"] == out["total"]
+    # recipes/memory_trace.py follows the cube: held at every hidden step, nothing of it evicted
+    from recipes.memory_trace import main as memory_trace
+
+    traced = memory_trace(["--define", "geo=--set memory.write_rule=geometric --set memory.capacity=4096 "
+                           "--set encoder.live_gaussians=512", "--variants", "geo", "--demo-dir", str(tmp_path / "demos"),
+                           "--episodes", "1", "--out", str(tmp_path / "trace")])
+    hidden_steps = traced[0]["summary"]["occluded"]
+    assert hidden_steps["steps"] == len(hidden) and hidden_steps["held_steps"] == len(hidden)
+    assert hidden_steps["lost_evicted"] == 0 and hidden_steps["to_body_cm_median"] < 10
+    assert sorted(p.name for p in (tmp_path / "trace").iterdir()) == [
+        "memory_trace_GM-HiddenBin-v1_cube.csv", "memory_trace_GM-HiddenBin-v1_cube.json", "memory_trace_GM-HiddenBin-v1_cube_geo.png"]
 
 
 @pytest.mark.sim

@@ -296,6 +296,28 @@ def test_contradicted_slots_see_through_or_another_colour_but_not_behind():
     assert not contradicted_slots(mean, color, torch.zeros_like(valid), depth, rgb, k[None, None], c2w[None, None]).any()
 
 
+def test_novel_insertion_in_the_learned_write_stops_inserting_a_held_scene():
+    """``memory.insert_rule="novel"``: the learned write with the geometric novelty test for (v). The first
+    view is inserted whole, a repeat of it adds little; p_new is each token's inserted share."""
+    torch.manual_seed(0)
+    cfg = small_config(**{"memory.insert_rule": "novel", "memory.capacity": 1024, "encoder.live_gaussians": 256,
+                          "memory.novelty_radius": 0.15})
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(0)
+    modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+    memory = empty_memory(cfg.memory.spec(), 1)
+    inserted = []
+    for t in range(4):
+        td = run(modules, scene(boxes=((0.0, 0.0, 0.05, 0.05),)), memory, t, cfg)
+        memory = td["next", "memory"]
+        inserted.append(int(td["uma", "inserted"]))
+        p_new = td["uma", "p_new"]
+        assert ((p_new >= 0) & (p_new <= 1)).all()
+    assert inserted[0] == 256 and inserted[-1] < 0.2 * inserted[0]
+    with pytest.raises(ValueError, match="insert_rule"):
+        GaussianMemory(small_config(**{"memory.insert_rule": "oracle"}))
+
+
 def test_geometric_write_inserts_only_what_is_new_and_keeps_a_hidden_box():
     """``memory.write_rule="geometric"``: no learned write. A static scene stops being inserted once
     held; a box lifted away is carved (the table is seen where it was); a box covered by a taller one

@@ -340,6 +340,13 @@ def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     assert robot_label[0, 3] == 0.0 and robot_weight[0, 3]  # the robot labelled "do not insert"
     right = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.99, 0.5]])
     assert insertion_loss(right, label, weight) < insertion_loss(1 - right, label, weight)
+    # weighted by the tokens' live Gaussians: a wrong call on the 3-Gaussian background costs 3x one on body 1 at x = 0.4
+    _, by_gaussians = insertion_labels(group, body, live, obs_mask, mem, by_gaussians=True)
+    assert by_gaussians[0].tolist() == [2.0, 1.0, 2.0, 0.0, 3.0, 0.0]
+    wrong_background = torch.tensor([[0.01, 0.99, 0.99, 0.5, 0.01, 0.5]])
+    wrong_moved = torch.tensor([[0.01, 0.01, 0.99, 0.5, 0.99, 0.5]])
+    assert insertion_loss(wrong_background, label, weight) == pytest.approx(insertion_loss(wrong_moved, label, weight).item())
+    assert insertion_loss(wrong_background, label, by_gaussians) > 2.5 * insertion_loss(wrong_moved, label, by_gaussians)
 
 
 def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):
