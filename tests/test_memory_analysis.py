@@ -438,7 +438,8 @@ def test_geometric_memory_keeps_the_hidden_cube_where_it_rests(tmp_path):
     out = probe.main([str(tmp_path / "demos"), "--episodes", "1", "--sharpness", "20",
                       "--set", "memory.write_rule=geometric", "--set", "memory.capacity=4096"])
     assert out["total"] >= 3 and out["right"] == out["total"]
-    # recipes/memory_trace.py follows the cube: held at every hidden step, nothing of it evicted
+    # recipes/memory_trace.py follows the cube: held at every hidden step, nothing of it evicted (its centroid
+    # is no test: the copies left along the carry pull it off the resting cube)
     from recipes.memory_trace import main as memory_trace
 
     traced = memory_trace(["--define", "geo=--set memory.write_rule=geometric --set memory.capacity=4096 "
@@ -446,7 +447,7 @@ def test_geometric_memory_keeps_the_hidden_cube_where_it_rests(tmp_path):
                            "--episodes", "1", "--out", str(tmp_path / "trace")])
     hidden_steps = traced[0]["summary"]["occluded"]
     assert hidden_steps["steps"] == len(hidden) and hidden_steps["held_steps"] == len(hidden)
-    assert hidden_steps["lost_evicted"] == 0 and hidden_steps["to_body_cm_median"] < 10
+    assert hidden_steps["lost_evicted"] == 0 and hidden_steps["top_token_body"]
     assert sorted(p.name for p in (tmp_path / "trace").iterdir()) == [
         "memory_trace_GM-HiddenBin-v1_cube.csv", "memory_trace_GM-HiddenBin-v1_cube.json", "memory_trace_GM-HiddenBin-v1_cube_geo.png"]
 
