@@ -137,7 +137,7 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     (session 15: a fitted writer inserted about 250 Gaussians a step and filled 1,024 slots in 3 steps).
     With ``by_gaussians`` the weight is each labelled token's number of live Gaussians (float), so the
     loss counts what a wrong decision writes into the memory (``PolicyConfig.insert_weight="gaussian"``):
-    with one weight per token, the table (one token of about half the live Gaussians) was re-inserted
+    with one weight per token, the table (one token, about 60% of the live Gaussians) was re-inserted
     at every step and filled the memory (session 40, ``recipes/memory_trace.py``).
     """
     n = obs_mask.shape[1]
