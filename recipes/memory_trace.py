@@ -94,33 +94,31 @@ def summarize(episodes: list, names: list) -> dict:
 
     from gm_rl import memory_analysis as ma
 
+    def mean(x):
+        return float(x.mean()) if x.numel() else None
+
     out = {}
     for split in ("occluded", "visible"):
-        rows = []
-        for e in episodes:
-            sel = e["seen"] & (e["occluded"] if split == "occluded" else ~e["occluded"])
-            rows.append({k: e[k][sel] for k in (*SERIES, "size")})
-        cat = {k: torch.cat([r[k] for r in rows]).float() for k in rows[0]} if rows else {}
-        n = int(cat["held"].numel()) if cat else 0
-        held = cat["held"] > 0 if n else torch.zeros(0, dtype=torch.bool)
-        top = cat["top_token_body"][held].long() if n else torch.zeros(0, dtype=torch.long)
-        pulled = {}
-        for v in top.unique().tolist():
-            pulled[ma.body_label(int(v), names)] = int((top == v).sum())
+        def pick(e):
+            return e["seen"] & (e["occluded"] if split == "occluded" else ~e["occluded"])
+
+        cat = {k: torch.cat([e[k][pick(e)] for e in episodes]).float() for k in (*SERIES, "size")}
+        held = cat["held"] > 0
 
         def med(x):
             x = x[held & torch.isfinite(x)]
             return float(x.median()) if x.numel() else None
 
+        top = cat["top_token_body"][held].long()
         out[split] = dict(
-            steps=n, held_steps=int(held.sum()), gaussians_held_mean=float(cat["held"].mean()) if n else None,
-            inserted=int(cat["inserted"].sum()) if n else 0, lost_pruned=int(cat["lost_pruned"].sum()) if n else 0,
-            lost_evicted=int(cat["lost_evicted"].sum()) if n else 0,
-            to_body_cm_median=med(cat["to_body_cm"]) if n else None, to_tcp_cm_median=med(cat["to_tcp_cm"]) if n else None,
-            nearer_tcp_steps=int((held & (cat["to_tcp_cm"] < cat["to_body_cm"])).sum()) if n else 0,
-            eta_median=med(cat["eta"]) if n else None, evidence_median=med(cat["evidence"]) if n else None,
-            existence_median=med(cat["existence"]) if n else None, top_token_body=pulled,
-            memory_size_mean=float(cat["size"].mean()) if n else None,
+            steps=int(held.numel()), held_steps=int(held.sum()), gaussians_held_mean=mean(cat["held"]),
+            inserted=int(cat["inserted"].sum()), lost_pruned=int(cat["lost_pruned"].sum()),
+            lost_evicted=int(cat["lost_evicted"].sum()),
+            to_body_cm_median=med(cat["to_body_cm"]), to_tcp_cm_median=med(cat["to_tcp_cm"]),
+            nearer_tcp_steps=int((held & (cat["to_tcp_cm"] < cat["to_body_cm"])).sum()),
+            eta_median=med(cat["eta"]), evidence_median=med(cat["evidence"]), existence_median=med(cat["existence"]),
+            top_token_body={ma.body_label(v, names): int((top == v).sum()) for v in top.unique().tolist()},
+            memory_size_mean=mean(cat["size"]),
         )
     return out
 

@@ -307,6 +307,25 @@ def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tm
     assert os.path.getsize(path) > 1000
 
 
+def test_memory_trace_summary_splits_steps_after_first_sight_by_visibility():
+    from recipes.memory_trace import SERIES, summarize
+
+    nan = float("nan")
+    ep = {k: torch.zeros(4) for k in SERIES}
+    ep.update(held=torch.tensor([0.0, 3, 2, 0]), lost_evicted=torch.tensor([0.0, 0, 1, 2]), size=torch.tensor([10.0, 12, 12, 12]),
+              to_body_cm=torch.tensor([nan, 1.0, 5.0, nan]), to_tcp_cm=torch.tensor([nan, 9.0, 2.0, nan]),
+              top_token_body=torch.tensor([-2.0, 3, -1, -2]),
+              seen=torch.tensor([False, True, True, True]), occluded=torch.tensor([True, False, True, True]))
+    out = summarize([ep], ["a", "b", "cube"])
+    hidden, seen = out["occluded"], out["visible"]
+    assert (hidden["steps"], hidden["held_steps"], hidden["lost_evicted"], hidden["nearer_tcp_steps"]) == (2, 1, 3, 1)
+    assert hidden["to_body_cm_median"] == 5.0 and hidden["top_token_body"] == {"robot": 1}
+    assert (seen["steps"], seen["held_steps"], seen["top_token_body"]) == (1, 1, {"cube": 1})
+    never = dict(ep, seen=torch.zeros(4, dtype=torch.bool))  # a body no view showed: no steps, no medians
+    empty = summarize([never], ["a", "b", "cube"])["occluded"]
+    assert empty["steps"] == 0 and empty["to_body_cm_median"] is None and empty["gaussians_held_mean"] is None
+
+
 def test_with_labeler_inserts_after_the_encoder(frozen_memory_policy):
     from gm_rl.modules.gaussian_encoder import GaussianEncoder
     from gm_rl.modules.gaussian_labeler import GaussianLabeler
