@@ -21,7 +21,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-from gm_rl.metrics import body_frame
+from gm_rl.metrics import body_frame, token_bodies
 
 
 def weighted_mean(err: torch.Tensor, weight: torch.Tensor, parts: bool = False):
@@ -141,19 +141,14 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     at every step and filled the memory (session 40, ``recipes/memory_trace.py``).
     """
     n = obs_mask.shape[1]
-    shifted = body_id + 1  # 0 robot, 1 background, k+1 object k
-    nb = int(shifted.max().clamp(min=0)) + 1
-    counts = torch.zeros(*group.shape[:1], n, nb, device=group.device)
-    index = (group.clamp(min=0) * nb + shifted.clamp(min=0)).to(torch.int64)
-    counts.view(group.shape[0], -1).scatter_add_(1, index, (group >= 0).to(counts.dtype))
-    token_body = counts.argmax(-1) - 1  # [B,N_o]
+    token_body = token_bodies(group, body_id, n)  # [B,N_o]
     mem_body, valid = memory.get(("label", "body_id")), memory.get("valid")
     near = torch.cdist(live_mean.to(memory.get("mean").dtype), memory.get("mean")) < radius  # [B,M,N]
     same = (body_id.unsqueeze(-1) == mem_body.unsqueeze(1)) & valid.unsqueeze(1)
     covered = (near & same).any(-1) & (group >= 0)  # [B,M]
     tokens = group.clamp(min=0)
-    held = torch.zeros(group.shape[0], n, device=group.device).scatter_add_(1, tokens, covered.to(counts.dtype))
-    size = torch.zeros_like(held).scatter_add_(1, tokens, (group >= 0).to(counts.dtype))
+    held = torch.zeros(group.shape[0], n, device=group.device).scatter_add_(1, tokens, covered.float())
+    size = torch.zeros_like(held).scatter_add_(1, tokens, (group >= 0).float())
     label = (held < min_covered * size).to(live_mean.dtype)
     if robot:
         label = label.masked_fill(token_body == -1, 0.0)

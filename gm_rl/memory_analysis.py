@@ -251,19 +251,6 @@ def per_body_errors(error: torch.Tensor, count: torch.Tensor, category: torch.Te
 
 
 # ---------------------------------------------------------------------------- pure: one body's Gaussians
-def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Which body each observation token stands for: group [B, M] (each live Gaussian's token, -1
-    none), body [B, M] (its label: -1 robot, 0 background, k body k) and optional valid [B, M] ->
-    [B, n] int64, the commonest label among the token's Gaussians (ties: the lowest; -2 where the
-    token holds none)."""
-    labels = int(body.max().clamp(min=0)) + 2 if body.numel() else 2  # robot, background, bodies 1..K
-    use = (group >= 0) & (body >= ROBOT) & (True if valid is None else valid.bool())
-    flat = group.long().clamp(min=0) * labels + (body.long() + 1).clamp(0, labels - 1)
-    counts = torch.zeros(group.shape[0], n * labels, device=group.device)
-    counts = counts.scatter_add_(1, flat * use, use.float()).view(-1, n, labels)
-    return torch.where(counts.sum(-1) > 0, counts.argmax(-1) - 1, torch.full(counts.shape[:2], -2, dtype=torch.long, device=group.device))
-
-
 def body_label(body_id: int, names: list) -> str:
     """A body label as a name: the body's (``names[k - 1]``), "robot", "background", "none" (-2) or
     "ghost" (-3, a ghost bank entry among a pointer's candidates)."""
@@ -279,7 +266,7 @@ def body_slot_trace(read: TensorDictBase, committed: TensorDictBase, match: torc
     [B, N]); match [B, N_o, N] (A_match of the write); eta [B, N] (the gate of ``read``'s slots); body:
     the label to follow (k for the k-th task body); body_pos [B, 3] metres, its true centre; tcp_pos
     [B, 3] metres; pruned_slots [B, N] bool, the slots this write pruned (``write_prunes``);
-    token_body [B, N_o] (``token_bodies``).
+    token_body [B, N_o] (``gm_rl.metrics.token_bodies``).
 
     Returns a dict of [B] tensors: ``held`` (Gaussians of the body after the write), ``inserted``,
     ``lost_pruned`` (freed by the existence rule), ``lost_evicted`` (gone otherwise: overwritten by an
@@ -296,7 +283,7 @@ def body_slot_trace(read: TensorDictBase, committed: TensorDictBase, match: torc
 
     before, after = mine(read), mine(committed)
     lost = retired_slots(read, committed) & before
-    new = after & (~read.get("valid") | (committed.get("t_created") != read.get("t_created")))
+    new = retired_slots(committed, read) & after  # what the write put in: gone when seen backwards
     nan = torch.full(before.shape[:1], float("nan"), device=eta.device)
 
     def slot_mean(x, sel):

@@ -118,3 +118,16 @@ def rollout_memory_metrics(rollout: TensorDictBase, moved_threshold: float = 0.0
         v = torch.cat(values) if values else torch.zeros(0)
         out[f"error_cm_{name}"] = float(v.mean()) if v.numel() else float("nan")
     return out
+
+
+def token_bodies(group: torch.Tensor, body: torch.Tensor, n: int, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Which body each observation token stands for: group [B, M] (each live Gaussian's token, -1
+    none), body [B, M] (its label: -1 robot, 0 background, k body k) and optional valid [B, M] ->
+    [B, n] int64, the commonest label among the token's Gaussians (ties: the lowest; -2 where the
+    token holds none)."""
+    labels = int(body.max().clamp(min=0)) + 2 if body.numel() else 2  # robot, background, bodies 1..K
+    use = (group >= 0) & (body >= -1) & (True if valid is None else valid.bool())
+    flat = group.long().clamp(min=0) * labels + (body.long() + 1).clamp(0, labels - 1)
+    counts = torch.zeros(group.shape[0], n * labels, device=group.device)
+    counts = counts.scatter_add_(1, flat * use, use.float()).view(-1, n, labels)
+    return torch.where(counts.sum(-1) > 0, counts.argmax(-1) - 1, torch.full(counts.shape[:2], -2, dtype=torch.long, device=group.device))

@@ -97,6 +97,39 @@ def variant_table(defines: list) -> tuple[dict, str]:
     return table, source
 
 
+def selected_variants(names: str, table: dict, source: str) -> list:
+    """The variants of a comma list ``names``, each checked against ``table`` (from ``source``)."""
+    wanted = [v.strip() for v in names.split(",") if v.strip()]
+    unknown = [v for v in wanted if v not in table]
+    if unknown:
+        raise KeyError(f"unknown variant(s) {unknown}; known: {sorted(table)} (from {source}); add one with --define")
+    return wanted
+
+
+def load_weights(policy, checkpoint_state, seed: int):
+    """Load a checkpoint's weights into ``policy`` (None: leave it at its initialisation). Returns (a
+    label saying which memory modules stayed untrained, the ``load_policy_weights`` report or None)."""
+    from gm_rl import memory_analysis as ma
+
+    if checkpoint_state is None:
+        return f"untrained init (seed {seed})", None
+    loaded = ma.load_policy_weights(policy, checkpoint_state["policy"])
+    memory_parts = {"GaussianEncoder", "ReadQueries", "GaussianMemory"}
+    fresh = sorted(memory_parts & set(loaded["fresh"]))
+    fresh += [f"{m} {', '.join(e)}" for m, e in loaded.get("partial", {}).items() if m in memory_parts]
+    label = f"checkpoint (iteration {checkpoint_state.get('iteration')})" + (f", untrained: {'; '.join(fresh)}" if fresh else "")
+    return label, loaded
+
+
+def write_csv(path, rows: list) -> None:
+    """``rows`` (dicts with the same keys) as a CSV with a header; an empty file when there are none."""
+    with open(path, "w", newline="") as f:
+        if rows:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+
+
 def variant_config(bc, variant_args: list, checkpoint_state):
     """(config, bc_curriculum Args) of a variant: the checkpoint's config + its overrides, or the
     recipe's config for those arguments."""
@@ -175,10 +208,7 @@ def main(argv=None):
     indices = list(range(len(dataset)))[: args.episodes or None]
     names = _names(env_id, dataset)
     table, source = variant_table(args.define)
-    wanted = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in wanted if v not in table]
-    if unknown:
-        raise KeyError(f"unknown variant(s) {unknown}; known: {sorted(table)} (from {source}); add one with --define")
+    wanted = selected_variants(args.variants, table, source)
     state = load_checkpoint(args.checkpoint) if args.checkpoint else None
     runs = [(v, state) for v in wanted]
     if state is not None and args.also_untrained:
@@ -210,15 +240,9 @@ def main(argv=None):
             row.update(weights="-", skipped=f"make_policy: {err}")
             results.append(row)
             continue
-        if ckpt is not None:
-            loaded = ma.load_policy_weights(policy, ckpt["policy"])
-            memory_parts = {"GaussianEncoder", "ReadQueries", "GaussianMemory"}
-            fresh = sorted(memory_parts & set(loaded["fresh"]))
-            fresh += [f"{m} {', '.join(e)}" for m, e in loaded.get("partial", {}).items() if m in memory_parts]
-            weights = f"checkpoint (iteration {ckpt.get('iteration')})" + (f", untrained: {'; '.join(fresh)}" if fresh else "")
+        weights, loaded = load_weights(policy, ckpt, args.seed)
+        if loaded is not None:
             row["weights_report"] = loaded
-        else:
-            weights = f"untrained init (seed {args.seed})"
         policy.eval()
         row["weights"] = weights
         row["config"] = dict(memory={k: getattr(cfg.memory, k) for k in vars(cfg.memory)}, write_every=cfg.policy.write_every)
@@ -303,11 +327,7 @@ def _write(args, env_id, indices, steps_total, results, names, source):
     lines += ["", f"Command: `{command}`", ""]
     (out / f"{prefix}.md").write_text("\n".join(lines))
     for path, rows in ((out / f"{prefix}.csv", csv_rows), (out / f"{prefix}_per_body.csv", body_rows)):
-        with open(path, "w", newline="") as f:
-            if rows:
-                w = csv.DictWriter(f, fieldnames=list(rows[0]))
-                w.writeheader()
-                w.writerows(rows)
+        write_csv(path, rows)
     (out / f"{prefix}.json").write_text(json.dumps(ma.json_ready(dict(
         env_id=env_id, demo_dir=args.demo_dir, episodes=len(indices), steps=steps_total, min_pixels=args.min_pixels,
         body_names=names, variants_from=source, command=command, results=results)), indent=1))

@@ -19,15 +19,15 @@ with one body (``--body``, default HiddenBin's cube, the body the lids hide) thr
 - which body's observation token carries most of their matched mass: what the write pulls them
   towards.
 
-Outputs in ``--out``: ``<prefix>.json`` (per variant, a summary over the steps no camera sees the
-body, and over all steps; the per-step series of every episode), ``<prefix>.csv`` (one row per
-variant x episode x step) and ``<prefix>_<variant>.png`` (episode ``--show-episode``, occluded steps
-shaded). A body never seen in an episode's views contributes no steps.
+Outputs in ``--out``: ``<prefix>.json`` (per variant, a summary over the steps after the body was
+first seen, split into those no camera sees it and the rest; the per-step series of every episode),
+``<prefix>.csv`` (one row per variant x episode x step) and ``<prefix>_<variant>.png`` (episode
+``--show-episode``, occluded steps shaded). A body never seen in an episode's views contributes no
+steps.
 """
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib.util
 import json
 import shlex
@@ -70,13 +70,14 @@ def tracer(stream, body: int):
     import torch
 
     from gm_rl import memory_analysis as ma
+    from gm_rl.metrics import token_bodies
 
     memory_module = stream.modules[-1]
 
     def observe(t, td, memory, committed):
         live = td.get("live")
         match = td.get(("uma", "match"))
-        tokens = ma.token_bodies(live.get("group"), live.get(("label", "body_id")), match.shape[1], live.get("valid"))
+        tokens = token_bodies(live.get("group"), live.get(("label", "body_id")), match.shape[1], live.get("valid"))
         pruned = ma.write_prunes(memory_module, td, memory) & td.get(("uma", "written")).reshape(-1, 1)
         pose = td.get(("privileged", "object_pose"))[:, body - 1, :3].float()
         tcp = td.get(("privileged", "tcp_pose"), None)  # a recording without the TCP: distances to it are NaN
@@ -146,10 +147,7 @@ def main(argv=None):
     if not 0 <= args.show_episode < len(indices):
         raise ValueError(f"--show-episode must index the {len(indices)} replayed episodes, got {args.show_episode}")
     table, source = mq.variant_table(args.define)
-    wanted = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = [v for v in wanted if v not in table]
-    if unknown:
-        raise KeyError(f"unknown variant(s) {unknown}; known: {sorted(table)} (from {source}); add one with --define")
+    wanted = mq.selected_variants(args.variants, table, source)
     state = load_checkpoint(args.checkpoint) if args.checkpoint else None
     bc = mq._bc_recipe()
     out = Path(args.out)
@@ -168,10 +166,7 @@ def main(argv=None):
             continue
         torch.manual_seed(args.seed)
         policy = make_policy(cfg)
-        weights = f"untrained init (seed {args.seed})"
-        if state is not None:
-            ma.load_policy_weights(policy, state["policy"])
-            weights = f"checkpoint (iteration {state.get('iteration')})"
+        weights, _ = mq.load_weights(policy, state, args.seed)
         policy.eval()
         stream = ma.MemoryStream(policy, seed=args.seed)
         observe = tracer(stream, body)
@@ -199,11 +194,7 @@ def main(argv=None):
               f"evicted {occ['lost_evicted']}, centroid to body {occ['to_body_cm_median']} cm / to TCP {occ['to_tcp_cm_median']} cm "
               f"(median), nearer the TCP in {occ['nearer_tcp_steps']} steps, pulled by {occ['top_token_body']}")
 
-    with open(out / f"{prefix}.csv", "w", newline="") as f:
-        if csv_rows:
-            w = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
-            w.writeheader()
-            w.writerows(csv_rows)
+    mq.write_csv(out / f"{prefix}.csv", csv_rows)
     (out / f"{prefix}.json").write_text(json.dumps(ma.json_ready(dict(
         env_id=env_id, demo_dir=args.demo_dir, body=args.body, checkpoint=args.checkpoint, episodes=indices,
         body_names=names, variants_from=source, command=command, results=results)), indent=1))

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import torch
 
-from gm_rl.memory_analysis import body_label, token_bodies
+from gm_rl.memory_analysis import body_label
+from gm_rl.metrics import token_bodies
 
 
 def parse_args(argv=None):

@@ -166,12 +166,14 @@ def test_load_policy_weights_matches_modules_when_one_is_inserted():
 
 # ---------------------------------------------------------------------------- one body's Gaussians
 def test_token_bodies_takes_the_commonest_valid_label_of_each_token():
+    from gm_rl.metrics import token_bodies
+
     group = torch.tensor([[0, 1, 1, 1, 2, -1, 2]])
     body = torch.tensor([[0, 3, -1, 3, 2, 5, 4]])
     valid = torch.tensor([[True, True, True, True, True, True, False]])
-    assert ma.token_bodies(group, body, 4).tolist() == [[0, 3, 2, -2]]  # token 2's tie: the lowest label
-    assert ma.token_bodies(group, body, 4, valid).tolist() == [[0, 3, 2, -2]]
-    assert ma.token_bodies(group, body, 4, valid & (body != 2)).tolist() == [[0, 3, -2, -2]]
+    assert token_bodies(group, body, 4).tolist() == [[0, 3, 2, -2]]  # token 2's tie: the lowest label
+    assert token_bodies(group, body, 4, valid).tolist() == [[0, 3, 2, -2]]
+    assert token_bodies(group, body, 4, valid & (body != 2)).tolist() == [[0, 3, -2, -2]]
     assert [ma.body_label(i, ["a", "b", "cube"]) for i in (3, -3, -2, -1, 0)] == ["cube", "ghost", "none", "robot", "background"]
 
 
