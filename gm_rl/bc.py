@@ -222,7 +222,8 @@ class SequenceBC:
         parts["temporal"] = temporal_loss(written, old_memory, static_bodies(pose, pose_before), parts=True)
         labels = insertion_labels(td.get(("live", "group")), td.get(("live", "label", "body_id")),
                                   td.get(("live", "mean")), td.get(("objects", "mask")), old_memory,
-                                  robot=p.insert_robot_label, by_gaussians=p.insert_weight == "gaussian")
+                                  robot=p.insert_robot_label, by_gaussians=p.insert_weight == "gaussian",
+                                  balanced=p.insert_weight == "balanced")
         parts["insert"] = insertion_loss(td.get(("uma", "p_new")), *labels, parts=True)
         parts["exist"] = existence_loss(written, pose, td.get("step_count"), parts=True)
         seen = seen_bodies(td.get(("live", "label", "body_id")), td.get(("live", "group")), pose.shape[1])

@@ -57,6 +57,8 @@ class MemoryConfig:
     #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured
     insert_rule: str = "learned"  # learned write's insertion (v): "learned": p_new of the insertion head | "novel":
     #   the geometric write's novelty test (ops.novel_live), the rest of the write learned (diagnostic, beyond the paper)
+    #   | "coverage": the insertion head also reads each token's share of live Gaussians the memory covers
+    #   (ops.token_coverage, beyond the paper: the matched-mass score is ~1 for every token, session 40)
     novelty_radius: float = 0.03  # metres, geometric / novel insertion: a live Gaussian is new without a memory one this close...
     novelty_colour: float = 0.2  # ...whose rgb is within this distance
     carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of
@@ -162,6 +164,7 @@ class PolicyConfig:
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
     insert_weight: str = "token"  # L_insert's weights: "token" (each token alike) | "gaussian" (by its live Gaussians:
     #   what a wrong decision costs the memory; unweighted, the table, one token of ~250 Gaussians, was inserted each step)
+    #   | "balanced" (by live Gaussians, the tokens to insert then weighing as much in all as those not to, per step)
     insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)
     lambda_exist: float = 0.0  # beyond the paper: BCE of existence on whether a memory Gaussian is still on its body (losses.existence_loss)
     lambda_propose: float = 0.0  # beyond the paper: L_update on the write's eta = 1 proposal, bodies in view (losses.proposal_loss)
@@ -212,11 +215,11 @@ CHOICES = {
     "memory.eta_mode": ("mlp", "evidence"),
     "memory.displacement": ("centroid", "surface"),
     "memory.write_rule": ("learned", "geometric"),
-    "memory.insert_rule": ("learned", "novel"),
+    "memory.insert_rule": ("learned", "novel", "coverage"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),
-    "policy.insert_weight": ("token", "gaussian"),
+    "policy.insert_weight": ("token", "gaussian", "balanced"),
     "policy.action_prior": ("none", "pointer"),
     "policy.prior_gripper": ("regress", "classify"),
     "policy.prior_form": ("linear", "primitives"),

@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 
 from gm_rl.metrics import body_frame, token_bodies
+from gm_rl.memory.ops import token_share
 
 
 def weighted_mean(err: torch.Tensor, weight: torch.Tensor, parts: bool = False):
@@ -120,7 +121,7 @@ def temporal_loss(new: TensorDictBase, old: TensorDictBase, static_body: torch.T
 
 def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torch.Tensor, obs_mask: torch.Tensor,
                      memory: TensorDictBase, radius: float = 0.05, min_covered: float = 0.5, robot: bool = False,
-                     by_gaussians: bool = False):
+                     by_gaussians: bool = False, balanced: bool = False):
     """Which observation tokens the write should insert: those whose surface the memory does not hold
     where it is seen now.
 
@@ -138,22 +139,29 @@ def insertion_labels(group: torch.Tensor, body_id: torch.Tensor, live_mean: torc
     With ``by_gaussians`` the weight is each labelled token's number of live Gaussians (float), so the
     loss counts what a wrong decision writes into the memory (``PolicyConfig.insert_weight="gaussian"``):
     with one weight per token, the table (one token, about 60% of the live Gaussians) was re-inserted
-    at every step and filled the memory (session 40, ``recipes/memory_trace.py``).
+    at every step and filled the memory (session 40, ``recipes/memory_trace.py``). ``balanced``
+    (``insert_weight="balanced"``) also weights by live Gaussians and then scales each step's label-1
+    tokens up so that they weigh as much in all as its label-0 ones: weighted by Gaussians alone, the
+    few small new tokens (the cube set down) weighed too little to be inserted (session 40).
     """
     n = obs_mask.shape[1]
     token_body = token_bodies(group, body_id, n)  # [B,N_o]
     mem_body, valid = memory.get(("label", "body_id")), memory.get("valid")
     near = torch.cdist(live_mean.to(memory.get("mean").dtype), memory.get("mean")) < radius  # [B,M,N]
     same = (body_id.unsqueeze(-1) == mem_body.unsqueeze(1)) & valid.unsqueeze(1)
-    covered = (near & same).any(-1) & (group >= 0)  # [B,M]
-    tokens = group.clamp(min=0)
-    held = torch.zeros(group.shape[0], n, device=group.device).scatter_add_(1, tokens, covered.float())
-    size = torch.zeros_like(held).scatter_add_(1, tokens, (group >= 0).float())
+    held, size = token_share(group, (near & same).any(-1), n)  # [B,N_o] covered Gaussians, all of them
     label = (held < min_covered * size).to(live_mean.dtype)
     if robot:
         label = label.masked_fill(token_body == -1, 0.0)
     weight = obs_mask.bool() & ((token_body >= 0) | robot) & (size > 0)
-    return label, (weight * size if by_gaussians else weight)
+    if not (by_gaussians or balanced):
+        return label, weight
+    weight = weight * size
+    if balanced:  # each step's tokens to insert weigh as much in all as those not to
+        pos, neg = (weight * label).sum(-1, keepdim=True), (weight * (1 - label)).sum(-1, keepdim=True)
+        scale = torch.where((pos > 0) & (neg > 0), neg / pos.clamp(min=1e-6), torch.ones_like(pos))
+        weight = weight * torch.where(label.bool(), scale, torch.ones_like(scale))
+    return label, weight
 
 
 def insertion_loss(p_new: torch.Tensor, label: torch.Tensor, weight: torch.Tensor, parts: bool = False):

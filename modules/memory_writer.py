@@ -20,7 +20,9 @@ From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
       tokens with p_new > 0.5 are inserted (straight-through: inserted existence carries p_new's
       gradient, so the loss reaches the insertion head).
       With ``MemoryConfig.insert_rule="novel"`` the geometric write's novelty test decides instead
-      (``insert_novel``; beyond the paper, a diagnostic: which part of a learned write fails).
+      (``insert_novel``; beyond the paper, a diagnostic: which part of a learned write fails), and
+      with ``insert_rule="coverage"`` MLP_ins also reads the share of token j's Gaussians the memory
+      already holds (``token_coverage``; beyond the paper, a learned insertion with a novelty feature).
 
 Beyond the paper (see DESIGN section 5): w_k is a share of softmax mass spread over all the
 Gaussians of a matched object, so log(w_k) is strongly negative even for well-matched entries
@@ -125,6 +127,8 @@ class MemoryWriter(nn.Module):
         with torch.no_grad():
             self.mlp_eta[-1].bias.fill_(-2.0)  # start by mostly preserving the memory
             self.mlp_ins[-1].bias.fill_(2.0)  # and by inserting what nothing matches
+        # a sub-module of its own, so that weights fitted without it load (it keeps its initialisation)
+        self.ins_coverage = nn.Linear(1, eta_hidden, bias=False) if mem.insert_rule == "coverage" else None
         self.gamma = nn.Parameter(torch.tensor(0.5))
         self.lam = nn.Parameter(torch.tensor(4.0))
         self.eta_a = self.eta_b = None
@@ -199,13 +203,24 @@ class MemoryWriter(nn.Module):
             score = match.sum(-1)
         else:
             score = match.amax(-1) * n_live
-        p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
+        p_new = torch.sigmoid(self.insertion_logit(q_obs, updated, live) - self.lam * score) * obs_mask
         if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
             updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
         else:
             updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
         return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
+
+    def insertion_logit(self, q_obs, memory, live) -> torch.Tensor:
+        """MLP_ins(q_j^obs,(L)) [B,N_o]; with ``insert_rule="coverage"`` the first layer also reads c_j,
+        the share of token j's live Gaussians that ``memory`` (after this write's prune) already holds
+        (:func:`token_coverage`): the matched-mass score is ~1 for every token once the memory holds
+        anything, so without c_j the head cannot tell a new surface from a held one (session 40)."""
+        if self.ins_coverage is None:
+            return self.mlp_ins(q_obs).squeeze(-1)
+        c = token_coverage(live, memory, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
+        hidden = self.mlp_ins[0](q_obs) + self.ins_coverage(c.unsqueeze(-1).to(q_obs.dtype))
+        return self.mlp_ins[1:](hidden).squeeze(-1)
 
     @staticmethod
     def _commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned):
@@ -257,9 +272,7 @@ class MemoryWriter(nn.Module):
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         updated, inserted = ops.insert(memory, new, t, subtask, init_existence=mem.init_existence)
-        tokens = group.clamp(min=0)
-        share = torch.zeros(group.shape[0], obs_mask.shape[-1], device=group.device).scatter_add_(1, tokens, novel.float())
-        size = torch.zeros_like(share).scatter_add_(1, tokens, candidate.float())
+        share, size = ops.token_share(torch.where(candidate, group, -1), novel, obs_mask.shape[-1])
         return updated, inserted, share / size.clamp(min=1) * obs_mask
 
     def insert_live(self, memory, live, p_new, t, subtask):
@@ -275,6 +288,16 @@ class MemoryWriter(nn.Module):
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         return ops.insert(memory, new, t, subtask, init_existence=self.mem.init_existence)
+
+
+def token_coverage(live: TensorDictBase, memory: TensorDictBase, n_tokens: int, radius: float, colour_tol: float):
+    """c [B,N_o] in [0,1]: the share of each observation token's live Gaussians that ``memory`` holds,
+    i.e. that ``ops.novel_live`` does not call new (0 for a token without live Gaussians).
+    live: [B] TensorDict of [B,M] (``mean``, ``color``, ``valid``, ``group``); memory: [B] of [B,N]."""
+    group = torch.where(live.get("valid"), live.get("group"), -1)
+    novel = ops.novel_live(live.get("mean"), live.get("color"), group >= 0, memory, radius, colour_tol)
+    new, size = ops.token_share(group, novel, n_tokens)
+    return (size - new) / size.clamp(min=1)
 
 
 def object_sizes_of_slots(memory: TensorDictBase) -> torch.Tensor:

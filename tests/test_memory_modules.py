@@ -318,6 +318,42 @@ def test_novel_insertion_in_the_learned_write_stops_inserting_a_held_scene():
         GaussianMemory(small_config(**{"memory.insert_rule": "oracle"}))
 
 
+def test_coverage_feature_is_each_tokens_held_share_and_reaches_the_insertion_head():
+    """``memory.insert_rule="coverage"``: c_j, the share of token j's live Gaussians the memory holds
+    (near and alike in colour), enters MLP_ins; a checkpoint's writer without it still loads."""
+    from gm_rl.modules.memory_writer import MemoryWriter, token_coverage
+    from tensordict import TensorDict
+
+    spec = small_config().memory.spec()
+    mem = empty_memory(spec.__class__(capacity=3, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = torch.tensor([[True, True, False]])
+    mem["mean"] = torch.tensor([[[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.2, 0.0, 0.0]]])
+    mem["color"] = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]])
+    # token 0: two held red Gaussians and one far; token 1: green where a red one is held (not alike);
+    # token 2: where only a free slot lies; the last Gaussian is invalid and counts for nothing
+    live = TensorDict({
+        "mean": torch.tensor([[[0.0, 0, 0], [0.01, 0, 0], [0.3, 0, 0], [0.0, 0.01, 0], [0.2, 0, 0], [0.0, 0, 0]]]),
+        "color": torch.tensor([[[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0], [1.0, 0, 0]]]),
+        "valid": torch.tensor([[True, True, True, True, True, False]]),
+        "group": torch.tensor([[0, 0, 0, 1, 2, 1]]),
+    }, batch_size=[1])
+    c = token_coverage(live, mem, 4, radius=0.03, colour_tol=0.2)
+    assert c[0].tolist() == pytest.approx([2 / 3, 0.0, 0.0, 0.0])
+    cfg = small_config(**{"memory.insert_rule": "coverage"})
+    writer = MemoryWriter(cfg.memory, obs_dim=8, time_dim=4, eta_hidden=16)
+    q = torch.randn(1, 4, 8)
+    empty = empty_memory(spec.__class__(capacity=3, feature_dim=spec.feature_dim), 1)
+    assert not torch.allclose(writer.insertion_logit(q, mem, live), writer.insertion_logit(q, empty, live))
+    plain = MemoryWriter(small_config().memory, obs_dim=8, time_dim=4, eta_hidden=16)
+    missing, unexpected = writer.load_state_dict(plain.state_dict(), strict=False)
+    assert missing == ["ins_coverage.weight"] and not unexpected
+    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+    enc.generator = torch.Generator().manual_seed(0)
+    td = run([enc, ReadQueries(cfg), GaussianMemory(cfg)], scene(boxes=((0.0, 0.0, 0.05, 0.05),)),
+             empty_memory(cfg.memory.spec(), 1), 0, cfg)
+    assert td["uma", "p_new"].isfinite().all() and td["next", "memory", "valid"].sum() == td["uma", "inserted"].sum()
+
+
 def test_geometric_write_inserts_only_what_is_new_and_keeps_a_hidden_box():
     """``memory.write_rule="geometric"``: no learned write. A static scene stops being inserted once
     held; a box lifted away is carved (the table is seen where it was); a box covered by a taller one

@@ -347,6 +347,12 @@ def test_insertion_labels_mark_what_the_memory_lacks_where_it_is_seen():
     wrong_moved = torch.tensor([[0.01, 0.01, 0.99, 0.5, 0.99, 0.5]])
     assert insertion_loss(wrong_background, label, weight) == pytest.approx(insertion_loss(wrong_moved, label, weight).item())
     assert insertion_loss(wrong_background, label, by_gaussians) > 2.5 * insertion_loss(wrong_moved, label, by_gaussians)
+    # balanced: the tokens to insert (6 Gaussians) scaled to weigh as much as the one not to (2)
+    _, balanced = insertion_labels(group, body, live, obs_mask, mem, balanced=True)
+    assert balanced[0].tolist() == pytest.approx([2.0, 1 / 3, 2 / 3, 0.0, 1.0, 0.0])
+    assert (balanced[0] * label[0]).sum() == pytest.approx((balanced[0] * (1 - label[0])).sum().item())
+    one_class = insertion_labels(group, body, live, obs_mask, mem, balanced=True, min_covered=0.0)  # all held
+    assert one_class[1][0].tolist() == by_gaussians[0].tolist()  # a step of one class keeps its weights
 
 
 def test_sequence_bc_lowers_the_loss_on_a_fixed_batch(cfg):

@@ -373,6 +373,18 @@ def novel_live(live_mean: torch.Tensor, live_color: torch.Tensor, live_ok: torch
     return live_ok & ~covered
 
 
+def token_share(group: torch.Tensor, flag: torch.Tensor, n_tokens: int):
+    """Per observation token, how many of its live Gaussians there are and how many are flagged.
+
+    group [B,M] each live Gaussian's token (-1: none); flag [B,M] bool -> (flagged [B,N_o], size [B,N_o])
+    float counts; a Gaussian with ``group`` -1 counts for neither."""
+    ok = group >= 0
+    tokens = group.clamp(min=0)
+    flagged = torch.zeros(group.shape[0], n_tokens, device=group.device).scatter_add_(1, tokens, (flag & ok).float())
+    size = torch.zeros_like(flagged).scatter_add_(1, tokens, ok.float())
+    return flagged, size
+
+
 def match_evidence(a_match: torch.Tensor) -> torch.Tensor:
     """Evidence w_k = sum_j A^match_jk (paper stage 4 (i)).
 
