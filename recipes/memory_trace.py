@@ -17,7 +17,9 @@ with one body (``--body``, default HiddenBin's cube, the body the lids hide) thr
   the hidden cube with the gripper that left it shows a small distance to the TCP);
 - their mean gate eta, match evidence w_k and existence;
 - which body's observation token carries most of their matched mass: what the write pulls them
-  towards.
+  towards;
+- and, for the whole scene, the insertion head's calls against L_insert's labels (tokens whose surface
+  the memory lacks inserted or missed, tokens it holds re-inserted or skipped).
 
 Outputs in ``--out``: ``<prefix>.json`` (per variant, a summary over the steps after the body was
 first seen, split into those no camera sees it and the rest; the per-step series of every episode),
@@ -37,6 +39,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 SERIES = ("held", "inserted", "lost_pruned", "lost_evicted", "to_body_cm", "to_tcp_cm", "eta", "evidence", "existence",
           "top_token_body", "top_token_share")
+# the insertion head's calls (p_new > 0.5) against L_insert's labels (gm_rl.losses.insertion_labels), per write:
+# tokens the memory lacks inserted / missed, tokens it holds inserted / skipped, and those held tokens' Gaussians inserted
+INSERTION = ("new_inserted", "new_missed", "held_inserted", "held_skipped", "held_gaussians_inserted")
 
 
 def parse_args(argv=None):
@@ -65,8 +70,26 @@ def _memory_quality():
     return module
 
 
-def tracer(stream, body: int):
-    """``replay_episode``'s observer: the ``body_slot_trace`` of each write, batch 1 -> dict of [1] tensors."""
+def insertion_calls(td, memory, robot: bool = False) -> dict:
+    """The write's insertion calls at one step against ``insertion_labels`` on the memory it read:
+    dict of [B] float tensors keyed by ``INSERTION`` (zero where the step did not write)."""
+    from gm_rl.losses import insertion_labels
+
+    live = td.get("live")
+    label, size = insertion_labels(live.get("group"), live.get(("label", "body_id")), live.get("mean"),
+                                   td.get(("objects", "mask")), memory, robot=robot, by_gaussians=True)
+    written = td.get(("uma", "written")).reshape(-1, 1)
+    weight = size > 0  # a labelled token (by_gaussians weighs each by its live Gaussians)
+    call = (td.get(("uma", "p_new")) > 0.5) & weight & written
+    new, held = label.bool() & weight, ~label.bool() & weight
+    return {"new_inserted": (call & new).sum(-1).float(), "new_missed": (~call & new & written).sum(-1).float(),
+            "held_inserted": (call & held).sum(-1).float(), "held_skipped": (~call & held & written).sum(-1).float(),
+            "held_gaussians_inserted": (size * (call & held)).sum(-1).float()}
+
+
+def tracer(stream, body: int, robot_label: bool = False):
+    """``replay_episode``'s observer: the ``body_slot_trace`` of each write and its ``insertion_calls``
+    (``robot_label``: as ``PolicyConfig.insert_robot_label``), batch 1 -> dict of [1] tensors."""
     import torch
 
     from gm_rl import memory_analysis as ma
@@ -82,8 +105,9 @@ def tracer(stream, body: int):
         pose = td.get(("privileged", "object_pose"))[:, body - 1, :3].float()
         tcp = td.get(("privileged", "tcp_pose"), None)  # a recording without the TCP: distances to it are NaN
         tcp = torch.full_like(pose, float("nan")) if tcp is None else tcp[:, :3].float()
-        return ma.body_slot_trace(memory, committed, match.float(), td.get(("uma", "eta")).float(), body, pose, tcp,
-                                  pruned, tokens)
+        trace = ma.body_slot_trace(memory, committed, match.float(), td.get(("uma", "eta")).float(), body, pose, tcp,
+                                   pruned, tokens)
+        return {**trace, **insertion_calls(td, memory, robot_label)}
 
     return observe
 
@@ -121,6 +145,7 @@ def summarize(episodes: list, names: list) -> dict:
             top_token_body={ma.body_label(v, names): int((top == v).sum()) for v in top.unique().tolist()},
             memory_size_mean=mean(cat["size"]),
         )
+    out["insertion"] = {k: int(sum(float(e[k].sum()) for e in episodes)) for k in INSERTION if all(k in e for e in episodes)}
     return out
 
 
@@ -169,7 +194,7 @@ def main(argv=None):
         weights, _ = mq.load_weights(policy, state, args.seed)
         policy.eval()
         stream = ma.MemoryStream(policy, seed=args.seed)
-        observe = tracer(stream, body)
+        observe = tracer(stream, body, cfg.policy.insert_robot_label)
         episodes = []
         for j, i in enumerate(tqdm(indices, desc=f"tracing {name}")):
             rec = ma.replay_episode(stream, dataset.episode(i), observer=observe)
@@ -180,7 +205,7 @@ def main(argv=None):
             episodes.append(trace)
             for t in range(len(pixels)):
                 csv_rows.append(dict(variant=name, episode=i, step=t, occluded=bool(trace["occluded"][t]),
-                                     **{k: float(trace[k][t]) for k in (*SERIES, "size")}))
+                                     **{k: float(trace[k][t]) for k in (*SERIES, *INSERTION, "size")}))
             if j == args.show_episode:
                 figure = plots.plot_body_trace(
                     {k: trace[k].numpy() for k in SERIES}, str(out / f"{prefix}_{name}.png"), occluded=trace["occluded"].numpy(),
@@ -192,7 +217,8 @@ def main(argv=None):
         occ = summary["occluded"]
         print(f"{name} [{weights}], occluded steps: held {occ['held_steps']}/{occ['steps']}, lost pruned {occ['lost_pruned']} / "
               f"evicted {occ['lost_evicted']}, centroid to body {occ['to_body_cm_median']} cm / to TCP {occ['to_tcp_cm_median']} cm "
-              f"(median), nearer the TCP in {occ['nearer_tcp_steps']} steps, pulled by {occ['top_token_body']}")
+              f"(median), nearer the TCP in {occ['nearer_tcp_steps']} steps, pulled by {occ['top_token_body']}; "
+              f"insertion calls (all steps) {summary['insertion']}")
 
     mq.write_csv(out / f"{prefix}.csv", csv_rows)
     (out / f"{prefix}.json").write_text(json.dumps(ma.json_ready(dict(

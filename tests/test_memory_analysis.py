@@ -285,7 +285,7 @@ def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tm
     ``write_prunes`` recomputes, the count of the box's Gaussians is conserved step to step, and the
     figure is drawn."""
     from gm_rl import plots
-    from recipes.memory_trace import SERIES, tracer
+    from recipes.memory_trace import INSERTION, SERIES, tracer
 
     stream = ma.MemoryStream(frozen_memory_policy, seed=0)
     trace = tracer(stream, 1)
@@ -297,7 +297,10 @@ def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tm
 
     rec = ma.replay_episode(stream, synthetic_episode(), observer=observe)
     got = rec["observed"]
-    assert set(got) == set(SERIES) and got["held"].shape == (4,)
+    assert set(got) == set(SERIES) | set(INSERTION) and got["held"].shape == (4,)
+    # every labelled token is called once a step it writes; at step 0 the empty memory holds nothing
+    calls = got["new_inserted"] + got["new_missed"] + got["held_inserted"] + got["held_skipped"]
+    assert (calls > 0).all() and got["held_inserted"][0] == 0 and got["held_skipped"][0] == 0
     assert all(a == b for a, b in checks)
     assert torch.equal(got["held"], rec["count"][:, 1])  # the box's Gaussians after each write
     before = torch.cat([torch.zeros(1, dtype=got["held"].dtype), got["held"][:-1]])
@@ -318,8 +321,10 @@ def test_memory_trace_summary_splits_steps_after_first_sight_by_visibility():
               to_body_cm=torch.tensor([nan, 1.0, 5.0, nan]), to_tcp_cm=torch.tensor([nan, 9.0, 2.0, nan]),
               top_token_body=torch.tensor([-2.0, 3, -1, -2]),
               seen=torch.tensor([False, True, True, True]), occluded=torch.tensor([True, False, True, True]))
+    ep.update(new_inserted=torch.tensor([2.0, 0, 1, 0]), held_inserted=torch.tensor([0.0, 1, 1, 1]))
     out = summarize([ep], ["a", "b", "cube"])
     hidden, seen = out["occluded"], out["visible"]
+    assert out["insertion"]["new_inserted"] == 3 and out["insertion"]["held_inserted"] == 3  # over every step
     assert (hidden["steps"], hidden["held_steps"], hidden["lost_evicted"], hidden["nearer_tcp_steps"]) == (2, 1, 3, 1)
     assert hidden["to_body_cm_median"] == 5.0 and hidden["top_token_body"] == {"robot": 1}
     assert (seen["steps"], seen["held_steps"], seen["top_token_body"]) == (1, 1, {"cube": 1})
