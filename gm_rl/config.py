@@ -52,13 +52,13 @@ class MemoryConfig:
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
     displacement: str = "centroid"  # "centroid": DESIGN section 5's centroid offset | "surface": nearest-neighbour
     #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
-    insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
+    insert_score: str = "mass"  # score_j of the insertion (v): "mass": total matched attention mass; "max": paper's
+    #   max_k A_jk | "coverage": the share of token j's live Gaussians the memory holds (memory_writer.token_coverage;
+    #   beyond the paper: a softmax row's mass is ~1 for every token once the memory holds anything, session 40)
     write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
     #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured
     insert_rule: str = "learned"  # learned write's insertion (v): "learned": p_new of the insertion head | "novel":
     #   the geometric write's novelty test (ops.novel_live), the rest of the write learned (diagnostic, beyond the paper)
-    #   | "coverage": the insertion head also reads each token's share of live Gaussians the memory covers
-    #   (ops.token_coverage, beyond the paper: the matched-mass score is ~1 for every token, session 40)
     novelty_radius: float = 0.03  # metres, geometric / novel insertion: a live Gaussian is new without a memory one this close...
     novelty_colour: float = 0.2  # ...whose rgb is within this distance
     carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of
@@ -215,7 +215,8 @@ CHOICES = {
     "memory.eta_mode": ("mlp", "evidence"),
     "memory.displacement": ("centroid", "surface"),
     "memory.write_rule": ("learned", "geometric"),
-    "memory.insert_rule": ("learned", "novel", "coverage"),
+    "memory.insert_rule": ("learned", "novel"),
+    "memory.insert_score": ("mass", "max", "coverage"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),

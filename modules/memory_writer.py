@@ -20,17 +20,19 @@ From the soft correspondence A_match [B, N_o, N] of the last cross-attention:
       tokens with p_new > 0.5 are inserted (straight-through: inserted existence carries p_new's
       gradient, so the loss reaches the insertion head).
       With ``MemoryConfig.insert_rule="novel"`` the geometric write's novelty test decides instead
-      (``insert_novel``; beyond the paper, a diagnostic: which part of a learned write fails), and
-      with ``insert_rule="coverage"`` MLP_ins also reads the share of token j's Gaussians the memory
-      already holds (``token_coverage``; beyond the paper, a learned insertion with a novelty feature).
+      (``insert_novel``; beyond the paper, a diagnostic: which part of a learned write fails).
 
 Beyond the paper (see DESIGN section 5): w_k is a share of softmax mass spread over all the
 Gaussians of a matched object, so log(w_k) is strongly negative even for well-matched entries
 of large objects. The evidence fed to the existence update is w_k times the size of k's memory
 object, the object's total matched mass, which is ~1 when one observation token covers it
 (existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
-``score_j`` is the total matched mass of token j (``insert_score="mass"``) or the paper's
-max_k A_jk scaled by the live count (``"max"``). The evidence-only gate reads the same
+``score_j`` is the total matched mass of token j (``insert_score="mass"``), the paper's
+max_k A_jk scaled by the live count (``"max"``), or the share of token j's live Gaussians the memory
+already holds (``"coverage"``, :func:`token_coverage`): A_match's rows are softmaxes over the memory,
+so a token's matched mass is ~1 whenever the memory holds anything, new surface or not (session 40),
+while the held share is ~0 for a new surface and ~1 for a held one, and at initialisation
+(bias 2, lambda 4) inserts a token the memory lacks and skips one it holds. The evidence-only gate reads the same
 size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
@@ -118,6 +120,7 @@ class MemoryWriter(nn.Module):
         check_choice("memory.displacement", mem.displacement)
         check_choice("memory.write_rule", mem.write_rule)
         check_choice("memory.insert_rule", mem.insert_rule)
+        check_choice("memory.insert_score", mem.insert_score)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -127,8 +130,6 @@ class MemoryWriter(nn.Module):
         with torch.no_grad():
             self.mlp_eta[-1].bias.fill_(-2.0)  # start by mostly preserving the memory
             self.mlp_ins[-1].bias.fill_(2.0)  # and by inserting what nothing matches
-        # a sub-module of its own, so that weights fitted without it load (it keeps its initialisation)
-        self.ins_coverage = nn.Linear(1, eta_hidden, bias=False) if mem.insert_rule == "coverage" else None
         self.gamma = nn.Parameter(torch.tensor(0.5))
         self.lam = nn.Parameter(torch.tensor(4.0))
         self.eta_a = self.eta_b = None
@@ -201,26 +202,17 @@ class MemoryWriter(nn.Module):
 
         if self.mem.insert_score == "mass":
             score = match.sum(-1)
-        else:
+        elif self.mem.insert_score == "max":
             score = match.amax(-1) * n_live
-        p_new = torch.sigmoid(self.insertion_logit(q_obs, updated, live) - self.lam * score) * obs_mask
+        else:  # held by the memory this write leaves, after its prune
+            score = token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
+        p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
             updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
         else:
             updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
         return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)
-
-    def insertion_logit(self, q_obs, memory, live) -> torch.Tensor:
-        """MLP_ins(q_j^obs,(L)) [B,N_o]; with ``insert_rule="coverage"`` the first layer also reads c_j,
-        the share of token j's live Gaussians that ``memory`` (after this write's prune) already holds
-        (:func:`token_coverage`): the matched-mass score is ~1 for every token once the memory holds
-        anything, so without c_j the head cannot tell a new surface from a held one (session 40)."""
-        if self.ins_coverage is None:
-            return self.mlp_ins(q_obs).squeeze(-1)
-        c = token_coverage(live, memory, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
-        hidden = self.mlp_ins[0](q_obs) + self.ins_coverage(c.unsqueeze(-1).to(q_obs.dtype))
-        return self.mlp_ins[1:](hidden).squeeze(-1)
 
     @staticmethod
     def _commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned):

@@ -318,10 +318,11 @@ def test_novel_insertion_in_the_learned_write_stops_inserting_a_held_scene():
         GaussianMemory(small_config(**{"memory.insert_rule": "oracle"}))
 
 
-def test_coverage_feature_is_each_tokens_held_share_and_reaches_the_insertion_head():
-    """``memory.insert_rule="coverage"``: c_j, the share of token j's live Gaussians the memory holds
-    (near and alike in colour), enters MLP_ins; a checkpoint's writer without it still loads."""
-    from gm_rl.modules.memory_writer import MemoryWriter, token_coverage
+def test_coverage_score_is_each_tokens_held_share_and_stops_inserting_a_held_scene():
+    """``memory.insert_score="coverage"``: score_j is the share of token j's live Gaussians the memory
+    holds (near and alike in colour); at initialisation the learned insertion then takes in the first
+    view and adds little of its repeats."""
+    from gm_rl.modules.memory_writer import token_coverage
     from tensordict import TensorDict
 
     spec = small_config().memory.spec()
@@ -339,19 +340,30 @@ def test_coverage_feature_is_each_tokens_held_share_and_reaches_the_insertion_he
     }, batch_size=[1])
     c = token_coverage(live, mem, 4, radius=0.03, colour_tol=0.2)
     assert c[0].tolist() == pytest.approx([2 / 3, 0.0, 0.0, 0.0])
-    cfg = small_config(**{"memory.insert_rule": "coverage"})
-    writer = MemoryWriter(cfg.memory, obs_dim=8, time_dim=4, eta_hidden=16)
-    q = torch.randn(1, 4, 8)
-    empty = empty_memory(spec.__class__(capacity=3, feature_dim=spec.feature_dim), 1)
-    assert not torch.allclose(writer.insertion_logit(q, mem, live), writer.insertion_logit(q, empty, live))
-    plain = MemoryWriter(small_config().memory, obs_dim=8, time_dim=4, eta_hidden=16)
-    missing, unexpected = writer.load_state_dict(plain.state_dict(), strict=False)
-    assert missing == ["ins_coverage.weight"] and not unexpected
-    enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
-    enc.generator = torch.Generator().manual_seed(0)
-    td = run([enc, ReadQueries(cfg), GaussianMemory(cfg)], scene(boxes=((0.0, 0.0, 0.05, 0.05),)),
-             empty_memory(cfg.memory.spec(), 1), 0, cfg)
-    assert td["uma", "p_new"].isfinite().all() and td["next", "memory", "valid"].sum() == td["uma", "inserted"].sum()
+
+    def inserts(score):
+        """Gaussians inserted per step: one box for two steps, then a second, green box beside it too."""
+        torch.manual_seed(0)
+        cfg = small_config(**{"memory.insert_score": score, "memory.capacity": 1024, "encoder.live_gaussians": 256,
+                              "memory.novelty_radius": 0.15})
+        enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+        enc.generator = torch.Generator().manual_seed(0)
+        modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+        memory, out = empty_memory(cfg.memory.spec(), 1), []
+        one, two = ((0.0, 0.0, 0.05, 0.05),), ((0.0, 0.0, 0.05, 0.05), (0.12, 0.0, 0.08, 0.06))
+        for t, boxes in enumerate((one, one, two, two)):
+            td = run(modules, scene(boxes=boxes, colors=((220, 30, 30), (30, 200, 30))), memory, t, cfg)
+            memory = td["next", "memory"]
+            out.append(int(td["uma", "inserted"]))
+        return out
+
+    coverage, mass = inserts("coverage"), inserts("mass")
+    assert coverage[0] > 200 and coverage[1] < 0.2 * coverage[0]  # a repeat adds little
+    # the new box (8 of the 256 Gaussians) goes in; with the matched mass as the score (~1) it does not
+    assert coverage[2] >= 6 and coverage[2] > coverage[1] and mass[2] < coverage[2]
+    assert coverage[3] < coverage[2]
+    with pytest.raises(ValueError, match="insert_score"):
+        GaussianMemory(small_config(**{"memory.insert_score": "oracle"}))
 
 
 def test_geometric_write_inserts_only_what_is_new_and_keeps_a_hidden_box():
