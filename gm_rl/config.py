@@ -52,7 +52,9 @@ class MemoryConfig:
     literal_update: bool = False  # eq. (update) applied to each Gaussian instead of the centroid form
     displacement: str = "centroid"  # "centroid": DESIGN section 5's centroid offset | "surface": nearest-neighbour
     #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
-    insert_score: str = "mass"  # "mass": total matched attention mass; "max": paper's max_k A_jk
+    insert_score: str = "mass"  # score_j of the insertion (v): "mass": total matched attention mass; "max": paper's
+    #   max_k A_jk | "coverage": the share of token j's live Gaussians the memory holds (memory_writer.token_coverage;
+    #   beyond the paper: a softmax row's mass is ~1 for every token once the memory holds anything, session 40)
     write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
     #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured
     insert_rule: str = "learned"  # learned write's insertion (v): "learned": p_new of the insertion head | "novel":
@@ -162,6 +164,7 @@ class PolicyConfig:
     lambda_insert: float = 0.0  # beyond the paper: BCE of p_new on which tokens the memory lacks (losses.insertion_labels)
     insert_weight: str = "token"  # L_insert's weights: "token" (each token alike) | "gaussian" (by its live Gaussians:
     #   what a wrong decision costs the memory; unweighted, the table, one token of ~250 Gaussians, was inserted each step)
+    #   | "balanced" (by live Gaussians, the tokens to insert then weighing as much in all as those not to, per step)
     insert_robot_label: bool = False  # L_insert labels the robot's tokens "do not insert" (default: they carry no label)
     lambda_exist: float = 0.0  # beyond the paper: BCE of existence on whether a memory Gaussian is still on its body (losses.existence_loss)
     lambda_propose: float = 0.0  # beyond the paper: L_update on the write's eta = 1 proposal, bodies in view (losses.proposal_loss)
@@ -213,10 +216,11 @@ CHOICES = {
     "memory.displacement": ("centroid", "surface"),
     "memory.write_rule": ("learned", "geometric"),
     "memory.insert_rule": ("learned", "novel"),
+    "memory.insert_score": ("mass", "max", "coverage"),
     "memory.token_consolidation": ("fifo", "merge"),
     "uma.readout": ("unified", "decoupled"),
     "policy.memory_type": ("gaussian", "token2d"),
-    "policy.insert_weight": ("token", "gaussian"),
+    "policy.insert_weight": ("token", "gaussian", "balanced"),
     "policy.action_prior": ("none", "pointer"),
     "policy.prior_gripper": ("regress", "classify"),
     "policy.prior_form": ("linear", "primitives"),

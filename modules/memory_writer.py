@@ -27,8 +27,12 @@ Gaussians of a matched object, so log(w_k) is strongly negative even for well-ma
 of large objects. The evidence fed to the existence update is w_k times the size of k's memory
 object, the object's total matched mass, which is ~1 when one observation token covers it
 (existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
-``score_j`` is the total matched mass of token j (``insert_score="mass"``) or the paper's
-max_k A_jk scaled by the live count (``"max"``). The evidence-only gate reads the same
+``score_j`` is the total matched mass of token j (``insert_score="mass"``), the paper's
+max_k A_jk scaled by the live count (``"max"``), or the share of token j's live Gaussians the memory
+already holds (``"coverage"``, :func:`token_coverage`): A_match's rows are softmaxes over the memory,
+so a token's matched mass is ~1 whenever the memory holds anything, new surface or not (session 40),
+while the held share is ~0 for a new surface and ~1 for a held one, and at initialisation
+(bias 2, lambda 4) inserts a token the memory lacks and skips one it holds. The evidence-only gate reads the same
 size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
@@ -116,6 +120,7 @@ class MemoryWriter(nn.Module):
         check_choice("memory.displacement", mem.displacement)
         check_choice("memory.write_rule", mem.write_rule)
         check_choice("memory.insert_rule", mem.insert_rule)
+        check_choice("memory.insert_score", mem.insert_score)
         self.mem = mem
         self.mlp_eta = nn.Sequential(
             nn.Linear(obs_dim + 1 + time_dim, eta_hidden), nn.ReLU(),
@@ -197,8 +202,10 @@ class MemoryWriter(nn.Module):
 
         if self.mem.insert_score == "mass":
             score = match.sum(-1)
-        else:
+        elif self.mem.insert_score == "max":
             score = match.amax(-1) * n_live
+        else:  # held by the memory this write leaves, after its prune
+            score = token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
             updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
@@ -257,9 +264,7 @@ class MemoryWriter(nn.Module):
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         updated, inserted = ops.insert(memory, new, t, subtask, init_existence=mem.init_existence)
-        tokens = group.clamp(min=0)
-        share = torch.zeros(group.shape[0], obs_mask.shape[-1], device=group.device).scatter_add_(1, tokens, novel.float())
-        size = torch.zeros_like(share).scatter_add_(1, tokens, candidate.float())
+        share, size = ops.token_share(torch.where(candidate, group, -1), novel, obs_mask.shape[-1])
         return updated, inserted, share / size.clamp(min=1) * obs_mask
 
     def insert_live(self, memory, live, p_new, t, subtask):
@@ -275,6 +280,16 @@ class MemoryWriter(nn.Module):
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         return ops.insert(memory, new, t, subtask, init_existence=self.mem.init_existence)
+
+
+def token_coverage(live: TensorDictBase, memory: TensorDictBase, n_tokens: int, radius: float, colour_tol: float):
+    """c [B,N_o] in [0,1]: the share of each observation token's live Gaussians that ``memory`` holds,
+    i.e. that ``ops.novel_live`` does not call new (0 for a token without live Gaussians).
+    live: [B] TensorDict of [B,M] (``mean``, ``color``, ``valid``, ``group``); memory: [B] of [B,N]."""
+    group = torch.where(live.get("valid"), live.get("group"), -1)
+    novel = ops.novel_live(live.get("mean"), live.get("color"), group >= 0, memory, radius, colour_tol)
+    new, size = ops.token_share(group, novel, n_tokens)
+    return (size - new) / size.clamp(min=1)
 
 
 def object_sizes_of_slots(memory: TensorDictBase) -> torch.Tensor:

@@ -318,6 +318,54 @@ def test_novel_insertion_in_the_learned_write_stops_inserting_a_held_scene():
         GaussianMemory(small_config(**{"memory.insert_rule": "oracle"}))
 
 
+def test_coverage_score_is_each_tokens_held_share_and_stops_inserting_a_held_scene():
+    """``memory.insert_score="coverage"``: score_j is the share of token j's live Gaussians the memory
+    holds (near and alike in colour); at initialisation the learned insertion then takes in the first
+    view and adds little of its repeats."""
+    from gm_rl.modules.memory_writer import token_coverage
+    from tensordict import TensorDict
+
+    spec = small_config().memory.spec()
+    mem = empty_memory(spec.__class__(capacity=3, feature_dim=spec.feature_dim), 1)
+    mem["valid"][:] = torch.tensor([[True, True, False]])
+    mem["mean"] = torch.tensor([[[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [0.2, 0.0, 0.0]]])
+    mem["color"] = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]])
+    # token 0: two held red Gaussians and one far; token 1: green where a red one is held (not alike);
+    # token 2: where only a free slot lies; the last Gaussian is invalid and counts for nothing
+    live = TensorDict({
+        "mean": torch.tensor([[[0.0, 0, 0], [0.01, 0, 0], [0.3, 0, 0], [0.0, 0.01, 0], [0.2, 0, 0], [0.0, 0, 0]]]),
+        "color": torch.tensor([[[1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [1.0, 0, 0], [1.0, 0, 0]]]),
+        "valid": torch.tensor([[True, True, True, True, True, False]]),
+        "group": torch.tensor([[0, 0, 0, 1, 2, 1]]),
+    }, batch_size=[1])
+    c = token_coverage(live, mem, 4, radius=0.03, colour_tol=0.2)
+    assert c[0].tolist() == pytest.approx([2 / 3, 0.0, 0.0, 0.0])
+
+    def inserts(score):
+        """Gaussians inserted per step: one box for two steps, then a second, green box beside it too."""
+        torch.manual_seed(0)
+        cfg = small_config(**{"memory.insert_score": score, "memory.capacity": 1024, "encoder.live_gaussians": 256,
+                              "memory.novelty_radius": 0.15})
+        enc = GaussianEncoder(cfg.encoder, cfg.memory.feature_dim)
+        enc.generator = torch.Generator().manual_seed(0)
+        modules = [enc, ReadQueries(cfg), GaussianMemory(cfg)]
+        memory, out = empty_memory(cfg.memory.spec(), 1), []
+        one, two = ((0.0, 0.0, 0.05, 0.05),), ((0.0, 0.0, 0.05, 0.05), (0.12, 0.0, 0.08, 0.06))
+        for t, boxes in enumerate((one, one, two, two)):
+            td = run(modules, scene(boxes=boxes, colors=((220, 30, 30), (30, 200, 30))), memory, t, cfg)
+            memory = td["next", "memory"]
+            out.append(int(td["uma", "inserted"]))
+        return out
+
+    coverage, mass = inserts("coverage"), inserts("mass")
+    assert coverage[0] > 200 and coverage[1] < 0.2 * coverage[0]  # a repeat adds little
+    # the new box (8 of the 256 Gaussians) goes in; with the matched mass as the score (~1) it does not
+    assert coverage[2] >= 6 and coverage[2] > coverage[1] and mass[2] < coverage[2]
+    assert coverage[3] < coverage[2]
+    with pytest.raises(ValueError, match="insert_score"):
+        GaussianMemory(small_config(**{"memory.insert_score": "oracle"}))
+
+
 def test_geometric_write_inserts_only_what_is_new_and_keeps_a_hidden_box():
     """``memory.write_rule="geometric"``: no learned write. A static scene stops being inserted once
     held; a box lifted away is carved (the table is seen where it was); a box covered by a taller one
