@@ -40,8 +40,10 @@ ROOT = Path(__file__).resolve().parent.parent
 SERIES = ("held", "inserted", "lost_pruned", "lost_evicted", "to_body_cm", "to_tcp_cm", "eta", "evidence", "existence",
           "top_token_body", "top_token_share")
 # the insertion head's calls (p_new > 0.5) against L_insert's labels (gm_rl.losses.insertion_labels), per write:
-# tokens the memory lacks inserted / missed, tokens it holds inserted / skipped, and those held tokens' Gaussians inserted
-INSERTION = ("new_inserted", "new_missed", "held_inserted", "held_skipped", "held_gaussians_inserted")
+# tokens the memory lacks inserted / missed, tokens it holds inserted / skipped, those held tokens' Gaussians inserted,
+# and how many labelled tokens the coverage test (c_j < 0.5, memory_writer.token_coverage) would call as the labels do
+INSERTION = ("new_inserted", "new_missed", "held_inserted", "held_skipped", "held_gaussians_inserted",
+             "coverage_agrees")
 
 
 def parse_args(argv=None):
@@ -70,10 +72,12 @@ def _memory_quality():
     return module
 
 
-def insertion_calls(td, memory, robot: bool = False) -> dict:
+def insertion_calls(td, memory, mem_cfg, robot: bool = False) -> dict:
     """The write's insertion calls at one step against ``insertion_labels`` on the memory it read:
-    dict of [B] float tensors keyed by ``INSERTION`` (zero where the step did not write)."""
+    dict of [B] float tensors keyed by ``INSERTION`` (zero where the step did not write). ``mem_cfg``
+    (MemoryConfig) gives the coverage test its novelty radius and colour."""
     from gm_rl.losses import insertion_labels
+    from gm_rl.modules.memory_writer import token_coverage
 
     live = td.get("live")
     label, size = insertion_labels(live.get("group"), live.get(("label", "body_id")), live.get("mean"),
@@ -82,14 +86,17 @@ def insertion_calls(td, memory, robot: bool = False) -> dict:
     weight = size > 0  # a labelled token (by_gaussians weighs each by its live Gaussians)
     call = (td.get(("uma", "p_new")) > 0.5) & weight & written
     new, held = label.bool() & weight, ~label.bool() & weight
+    c = token_coverage(live, memory, label.shape[1], mem_cfg.novelty_radius, mem_cfg.novelty_colour)
     return {"new_inserted": (call & new).sum(-1).float(), "new_missed": (~call & new & written).sum(-1).float(),
             "held_inserted": (call & held).sum(-1).float(), "held_skipped": (~call & held & written).sum(-1).float(),
-            "held_gaussians_inserted": (size * (call & held)).sum(-1).float()}
+            "held_gaussians_inserted": (size * (call & held)).sum(-1).float(),
+            "coverage_agrees": ((c < 0.5) == label.bool()).logical_and(weight & written).sum(-1).float()}
 
 
 def tracer(stream, body: int, robot_label: bool = False):
     """``replay_episode``'s observer: the ``body_slot_trace`` of each write and its ``insertion_calls``
-    (``robot_label``: as ``PolicyConfig.insert_robot_label``), batch 1 -> dict of [1] tensors."""
+    (``robot_label``: as ``PolicyConfig.insert_robot_label``; the coverage test with the stream's memory
+    config), batch 1 -> dict of [1] tensors."""
     import torch
 
     from gm_rl import memory_analysis as ma
@@ -107,7 +114,7 @@ def tracer(stream, body: int, robot_label: bool = False):
         tcp = torch.full_like(pose, float("nan")) if tcp is None else tcp[:, :3].float()
         trace = ma.body_slot_trace(memory, committed, match.float(), td.get(("uma", "eta")).float(), body, pose, tcp,
                                    pruned, tokens)
-        return {**trace, **insertion_calls(td, memory, robot_label)}
+        return {**trace, **insertion_calls(td, memory, memory_module.cfg.memory, robot_label)}
 
     return observe
 

@@ -301,6 +301,7 @@ def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tm
     # every labelled token is called once a step it writes; at step 0 the empty memory holds nothing
     calls = got["new_inserted"] + got["new_missed"] + got["held_inserted"] + got["held_skipped"]
     assert (calls > 0).all() and got["held_inserted"][0] == 0 and got["held_skipped"][0] == 0
+    assert (got["coverage_agrees"] <= calls).all() and got["coverage_agrees"][0] == calls[0]  # nothing held: all new
     assert all(a == b for a, b in checks)
     assert torch.equal(got["held"], rec["count"][:, 1])  # the box's Gaussians after each write
     before = torch.cat([torch.zeros(1, dtype=got["held"].dtype), got["held"][:-1]])
