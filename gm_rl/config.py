@@ -53,7 +53,7 @@ class MemoryConfig:
     displacement: str = "centroid"  # "centroid": DESIGN section 5's centroid offset | "surface": nearest-neighbour
     #   offsets of the observed Gaussians (ops.surface_displacement: a partly hidden static body stays put)
     insert_score: str = "mass"  # score_j of the insertion (v): "mass": total matched attention mass; "max": paper's
-    #   max_k A_jk | "coverage": the share of token j's live Gaussians the memory holds (memory_writer.token_coverage;
+    #   max_k A_jk | "coverage": the share of token j's live Gaussians the memory holds (ops.token_coverage;
     #   beyond the paper: a softmax row's mass is ~1 for every token once the memory holds anything, session 40)
     write_rule: str = "learned"  # "learned": the paper's write stream (i)-(v) | "geometric": no learned write, a
     #   mapping baseline: insert the live Gaussians the memory lacks, fade the slots a view sees through or recoloured

@@ -29,11 +29,11 @@ object, the object's total matched mass, which is ~1 when one observation token 
 (existence unchanged), > 1 when several do and ~0 when none does, whatever the object's size.
 ``score_j`` is the total matched mass of token j (``insert_score="mass"``), the paper's
 max_k A_jk scaled by the live count (``"max"``), or the share of token j's live Gaussians the memory
-already holds (``"coverage"``, :func:`token_coverage`): A_match's rows are softmaxes over the memory,
+already holds (``"coverage"``, ``ops.token_coverage``): A_match's rows are softmaxes over the memory,
 so a token's matched mass is ~1 whenever the memory holds anything, new surface or not (session 40),
-while the held share is ~0 for a new surface and ~1 for a held one, and at initialisation
-(bias 2, lambda 4) inserts a token the memory lacks and skips one it holds. The evidence-only gate reads the same
-size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
+while the held share is ~0 for a new surface and ~1 for a held one; at initialisation (bias 2,
+lambda 4) it inserts a token the memory lacks and skips one it holds. The evidence-only gate reads
+the same size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
 Also beyond the paper, ``MemoryConfig.write_rule="geometric"`` replaces (i)-(v) with a write that has
@@ -205,7 +205,7 @@ class MemoryWriter(nn.Module):
         elif self.mem.insert_score == "max":
             score = match.amax(-1) * n_live
         else:  # held by the memory this write leaves, after its prune
-            score = token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
+            score = ops.token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
         p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
             updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
@@ -280,16 +280,6 @@ class MemoryWriter(nn.Module):
         if ("label", "body_id") in live.keys(True):
             new.set("label", live.get("label"))
         return ops.insert(memory, new, t, subtask, init_existence=self.mem.init_existence)
-
-
-def token_coverage(live: TensorDictBase, memory: TensorDictBase, n_tokens: int, radius: float, colour_tol: float):
-    """c [B,N_o] in [0,1]: the share of each observation token's live Gaussians that ``memory`` holds,
-    i.e. that ``ops.novel_live`` does not call new (0 for a token without live Gaussians).
-    live: [B] TensorDict of [B,M] (``mean``, ``color``, ``valid``, ``group``); memory: [B] of [B,N]."""
-    group = torch.where(live.get("valid"), live.get("group"), -1)
-    novel = ops.novel_live(live.get("mean"), live.get("color"), group >= 0, memory, radius, colour_tol)
-    new, size = ops.token_share(group, novel, n_tokens)
-    return (size - new) / size.clamp(min=1)
 
 
 def object_sizes_of_slots(memory: TensorDictBase) -> torch.Tensor:

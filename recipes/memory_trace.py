@@ -41,7 +41,7 @@ SERIES = ("held", "inserted", "lost_pruned", "lost_evicted", "to_body_cm", "to_t
           "top_token_body", "top_token_share")
 # the insertion head's calls (p_new > 0.5) against L_insert's labels (gm_rl.losses.insertion_labels), per write:
 # tokens the memory lacks inserted / missed, tokens it holds inserted / skipped, those held tokens' Gaussians inserted,
-# and how many labelled tokens the coverage test (c_j < 0.5, memory_writer.token_coverage) would call as the labels do
+# and how many labelled tokens the coverage test (c_j < 0.5, ops.token_coverage) would call as the labels do
 INSERTION = ("new_inserted", "new_missed", "held_inserted", "held_skipped", "held_gaussians_inserted",
              "coverage_agrees")
 
@@ -77,7 +77,7 @@ def insertion_calls(td, memory, mem_cfg, robot: bool = False) -> dict:
     dict of [B] float tensors keyed by ``INSERTION`` (zero where the step did not write). ``mem_cfg``
     (MemoryConfig) gives the coverage test its novelty radius and colour."""
     from gm_rl.losses import insertion_labels
-    from gm_rl.modules.memory_writer import token_coverage
+    from gm_rl.memory.ops import token_coverage
 
     live = td.get("live")
     label, size = insertion_labels(live.get("group"), live.get(("label", "body_id")), live.get("mean"),

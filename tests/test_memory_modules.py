@@ -322,7 +322,7 @@ def test_coverage_score_is_each_tokens_held_share_and_stops_inserting_a_held_sce
     """``memory.insert_score="coverage"``: score_j is the share of token j's live Gaussians the memory
     holds (near and alike in colour); at initialisation the learned insertion then takes in the first
     view and adds little of its repeats."""
-    from gm_rl.modules.memory_writer import token_coverage
+    from gm_rl.memory.ops import token_coverage
     from tensordict import TensorDict
 
     spec = small_config().memory.spec()

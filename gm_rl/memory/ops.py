@@ -385,6 +385,16 @@ def token_share(group: torch.Tensor, flag: torch.Tensor, n_tokens: int):
     return flagged, size
 
 
+def token_coverage(live: TensorDictBase, memory: TensorDictBase, n_tokens: int, radius: float, colour_tol: float):
+    """c [B,N_o] in [0,1]: the share of each observation token's live Gaussians that ``memory`` holds,
+    i.e. that :func:`novel_live` does not call new (0 for a token without live Gaussians).
+    live: [B] TensorDict of [B,M] (``mean``, ``color``, ``valid``, ``group``); memory: [B] of [B,N]."""
+    group = torch.where(live.get("valid"), live.get("group"), -1)
+    novel = novel_live(live.get("mean"), live.get("color"), group >= 0, memory, radius, colour_tol)
+    new, size = token_share(group, novel, n_tokens)
+    return (size - new) / size.clamp(min=1)
+
+
 def match_evidence(a_match: torch.Tensor) -> torch.Tensor:
     """Evidence w_k = sum_j A^match_jk (paper stage 4 (i)).
 
