@@ -321,7 +321,8 @@ def test_novel_insertion_in_the_learned_write_stops_inserting_a_held_scene():
 def test_coverage_score_is_each_tokens_held_share_and_stops_inserting_a_held_scene():
     """``memory.insert_score="coverage"``: score_j is the share of token j's live Gaussians the memory
     holds (near and alike in colour); at initialisation the learned insertion then takes in the first
-    view and adds little of its repeats."""
+    view, adds little of its repeats, and takes in a box that appears later, which it does not with the
+    matched mass as the score."""
     from gm_rl.memory.ops import token_coverage
     from tensordict import TensorDict
 
