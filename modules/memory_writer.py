@@ -178,7 +178,6 @@ class MemoryWriter(nn.Module):
         if self.mem.write_rule == "geometric":
             return self.geometric_write(memory, live, obs_mask, t, subtask, write, visible)
         valid = memory.get("valid")
-        n_live = valid.sum(-1, keepdim=True).clamp(min=1).float()
         w = ops.match_evidence(match)
         h_obs = ops.soft_aggregate(match, q_obs)
         evidence = w * object_sizes_of_slots(memory)  # the object's matched mass (module docstring)
@@ -200,16 +199,16 @@ class MemoryWriter(nn.Module):
         # without soft existence, prune only frees corrupted (non-finite) slots: existence is unchanged
         updated, pruned = ops.prune(updated, self.mem.existence_threshold)
 
-        if self.mem.insert_score == "mass":
-            score = match.sum(-1)
-        elif self.mem.insert_score == "max":
-            score = match.amax(-1) * n_live
-        else:  # held by the memory this write leaves, after its prune
-            score = ops.token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
-        p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
         if self.mem.insert_rule == "novel":  # the novelty test decides (no gradient reaches the insertion head)
             updated, inserted, p_new = self.insert_novel(updated, live, obs_mask, t, subtask)
         else:
+            if self.mem.insert_score == "mass":
+                score = match.sum(-1)
+            elif self.mem.insert_score == "max":
+                score = match.amax(-1) * valid.sum(-1, keepdim=True).clamp(min=1).float()
+            else:  # held by the memory this write leaves, after its prune
+                score = ops.token_coverage(live, updated, q_obs.shape[1], self.mem.novelty_radius, self.mem.novelty_colour)
+            p_new = torch.sigmoid(self.mlp_ins(q_obs).squeeze(-1) - self.lam * score) * obs_mask
             updated, inserted = self.insert_live(updated, live, p_new, t, subtask)
 
         return self._commit(memory, updated, write, obs_mask, eta, p_new, disp, inserted, pruned)

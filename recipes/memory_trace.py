@@ -82,15 +82,15 @@ def insertion_calls(td, memory, mem_cfg, robot: bool = False) -> dict:
     live = td.get("live")
     label, size = insertion_labels(live.get("group"), live.get(("label", "body_id")), live.get("mean"),
                                    td.get(("objects", "mask")), memory, robot=robot, by_gaussians=True)
-    written = td.get(("uma", "written")).reshape(-1, 1)
-    weight = size > 0  # a labelled token (by_gaussians weighs each by its live Gaussians)
-    call = (td.get(("uma", "p_new")) > 0.5) & weight & written
+    # a labelled token (by_gaussians weighs each by its live Gaussians) of a step that wrote
+    weight = (size > 0) & td.get(("uma", "written")).reshape(-1, 1)
+    call = td.get(("uma", "p_new")) > 0.5
     new, held = label.bool() & weight, ~label.bool() & weight
     c = token_coverage(live, memory, label.shape[1], mem_cfg.novelty_radius, mem_cfg.novelty_colour)
-    return {"new_inserted": (call & new).sum(-1).float(), "new_missed": (~call & new & written).sum(-1).float(),
-            "held_inserted": (call & held).sum(-1).float(), "held_skipped": (~call & held & written).sum(-1).float(),
+    return {"new_inserted": (call & new).sum(-1).float(), "new_missed": (~call & new).sum(-1).float(),
+            "held_inserted": (call & held).sum(-1).float(), "held_skipped": (~call & held).sum(-1).float(),
             "held_gaussians_inserted": (size * (call & held)).sum(-1).float(),
-            "coverage_agrees": ((c < 0.5) == label.bool()).logical_and(weight & written).sum(-1).float()}
+            "coverage_agrees": (((c < 0.5) == label.bool()) & weight).sum(-1).float()}
 
 
 def tracer(stream, body: int, robot_label: bool = False):
