@@ -44,6 +44,10 @@ VARIANTS: dict[str, list[str]] = {
     # ``chain`` budget, whose ``full`` is a measured profile with the decoupled readout and the geometric write
     "unified": ["--set", "uma.readout=unified"],
     "learned_write": LEARNED,
+    # beyond the paper (session 41's probe s41_scw): the insertion scores a token by the share of its live
+    # Gaussians the memory already holds (ops.token_coverage) instead of its matched attention mass, which is
+    # about 1 for every token once the memory holds anything; L_insert of stage 3b weighs tokens by their Gaussians
+    "learned_write_coverage": [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian"],
     "two_view": ["--cameras", "two_view"],
     **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
 }
@@ -66,6 +70,7 @@ LAYOUT: list[tuple[str | None, list[tuple[str, str]]]] = [
                                          ("unified", "UMA (unified read/write)"),
                                          ("full", "full (the budget's reference)")]),
     ("Learned vs geometric write", [("learned_write", "the paper's learned write stream"),
+                                    ("learned_write_coverage", "learned write, coverage insertion score (beyond the paper)"),
                                     ("full", "full (the budget's reference)")]),
     ("View count", [("two_view", "2 views"), ("full", "3 views (full, default)")]),
     ("Memory capacity", [(f"capacity_{n}", f"{n} Gaussians" + (" (default)" if n == DEFAULT_CAPACITY else ""))

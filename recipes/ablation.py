@@ -12,7 +12,8 @@ Budget ``chain``: a cell is one ``recipes/chain.py`` run instead, the chain that
 targets, with the task's measured profile (``CHAIN_TASKS``; HiddenBin and PutBack only) and the
 variant's ``--set`` overrides after it. Its ``full`` is that profile, which already holds the
 decoupled readout and the geometric write: ``decoupled`` shares its run, and the paper's UMA
-(``unified``) and learned write (``learned_write``; refused with PutBack's ghost bank) are rows of
+(``unified``) and learned write (``learned_write``, and ``learned_write_coverage`` with the coverage
+insertion score; refused with PutBack's ghost bank) are rows of
 their own. A learned write gets its writer fitted alone (chain.py's stage 3b), and the eta ladder
 (``fixed_eta`` .. ``soft_existence``) runs on it; a gate passed through to the geometric write is
 refused (it would train the same policy again). ``token2d`` keeps the pointer over the frame's
@@ -122,7 +123,7 @@ CHAIN_TASKS: dict[str, list[str]] = {
 }
 # The learned write's fields: a variant changing them trains nothing different under the geometric write
 LEARNED_WRITE_FIELDS = ("memory.eta_mode", "memory.fixed_eta", "memory.soft_existence", "memory.visibility_aware",
-                        "memory.displacement")
+                        "memory.displacement", "memory.insert_score")
 # what ends a task's episode early (evaluate.py's "failed early"), for the failure table's reader
 FAILURE_NOTE = ("Early: a failure condition of the task ended the episode (`GM-HiddenBin-v1`: the cube put in the "
                 "other bin, or a touch on the wrong lid, the guess a policy without memory makes; `GM-PutBack-v1`: a "

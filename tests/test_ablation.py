@@ -24,9 +24,10 @@ def load_recipe():
 # ---- pure functions ---------------------------------------------------------------------------
 def test_variants_names_order_and_overrides():
     names = list(ab.VARIANTS)
-    assert names[:12] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
-                          "soft_existence", "full", "decoupled", "unified", "learned_write", "two_view"]
-    assert names[12:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
+    assert names[:13] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
+                          "soft_existence", "full", "decoupled", "unified", "learned_write", "learned_write_coverage",
+                          "two_view"]
+    assert names[13:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
     assert ab.VARIANTS["full"] == []
     assert ab.VARIANTS["two_view"] == ["--cameras", "two_view"]
     assert ab.VARIANTS["capacity_512"] == ["--set", "memory.capacity=512"]
@@ -455,6 +456,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     ("token2d", "ghost bank"),  # PutBack's goal pointer points at the 3D memory's ghost bank
     ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
     ("fixed_eta", "geometric"),  # so is every rung of the eta ladder, which names the learned write
+    ("learned_write_coverage", "geometric"),
 ])
 def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, variant, match):
     recipe = load_recipe()
@@ -479,13 +481,16 @@ def test_chain_budget_runs_two_views_as_a_chain_of_its_own_and_refuses_flags_cha
 def test_chain_budget_runs_the_eta_ladder_and_the_2d_memory_on_hiddenbin_and_refuses_a_gate_the_geometric_write_ignores(tmp_path):
     recipe = load_recipe()
     fake = FakeChain(recipe.load_chain())
-    argv = _chain_argv(tmp_path, "--variants", "fixed_eta,learned_write,token2d", "--tasks", HB)
+    argv = _chain_argv(tmp_path, "--variants", "fixed_eta,learned_write,learned_write_coverage,token2d",
+                         "--tasks", HB)
     recipe.main(argv, train_cell=fake)
     by = {a.run_name.split(ab.SEP)[0]: a for a in fake.calls}
     assert by["token2d"].overrides == ["policy.memory_type=token2d", "policy.pointer_goal_memory=False",
                                        "policy.lambda_goal_memory_colour=0.0"]  # the 3D memory's own cue off
     assert by["fixed_eta"].overrides == ["memory.write_rule=learned", "memory.fixed_eta=0.3", "memory.soft_existence=False"]
     assert by["learned_write"].overrides == ["memory.write_rule=learned"] and by["fixed_eta"].profile == "hiddenbin"
+    assert by["learned_write_coverage"].overrides == ["memory.write_rule=learned", "memory.insert_score=coverage",
+                                                      "policy.insert_weight=gaussian"]
     fake.calls.clear()
     with pytest.raises(SystemExit, match="does not use"):  # a gate passed through to the profile's geometric write
         recipe.main(_chain_argv(tmp_path, "--variants", "full", "--tasks", HB, "--set", "memory.fixed_eta=0.3"),
