@@ -45,6 +45,8 @@ class MemoryConfig:
     init_existence: float = 0.9  # existence of freshly inserted Gaussians
     visibility_aware: bool = False  # decay existence only where a slot is observable (DESIGN section 5)
     visibility_margin: float = 0.03  # metres, visibility_aware: a slot up to this far behind the observed surface counts as observable
+    visibility_gate: bool = False  # beyond the paper: the learned write moves only the slots some view can observe
+    #   (eta_k * visible_k, the same test and margin): a body no view sees (the cube under its lid) keeps its place
     fixed_eta: float | None = None  # passive memory ablation: a constant gate (overrides eta_mode)
     eta_mode: str = "mlp"  # "mlp": sigma(MLP_eta([h~; w; PE_T])) | "evidence": sigma(a log(w + eps) + b)
     #   (the evidence gate reads w as the existence update does: times the slot's object size, MemoryWriter)

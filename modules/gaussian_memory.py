@@ -296,7 +296,7 @@ class GaussianMemory(TensorDictModuleBase):
             else:
                 time_features = self.tokenizer.time_features(memory.get("t_modified"), t)  # every slot: the writer's
                 visible = None
-                if mem.visibility_aware:
+                if mem.visibility_aware or mem.visibility_gate:
                     visible = visible_slots(
                         memory.get("mean"), memory.get("valid"),
                         *(tensordict.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")), margin=mem.visibility_margin,

@@ -36,6 +36,10 @@ lambda 4) it inserts a token the memory lacks and skips one it holds. The eviden
 the same size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
+With ``MemoryConfig.visibility_gate`` (beyond the paper) eta_k is zero where no view can observe slot k
+(``visible_slots``): the soft match gives a hidden body's copies to some visible token all the same
+(the gripper's, which carries its own body away), and an update there drags what nobody saw move.
+
 Also beyond the paper, ``MemoryConfig.write_rule="geometric"`` replaces (i)-(v) with a write that has
 nothing learned, as a reference for the learned ones (``MemoryWriter.geometric_write``): insert the
 live Gaussians the memory lacks (``ops.novel_live``), fade the slots a view sees through or sees in
@@ -169,8 +173,8 @@ class MemoryWriter(nn.Module):
         obs_centroid [B,N_o,3]; live: [B] TensorDict of the M live Gaussians (``group`` [B,M]);
         time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged;
         also forced False where obs_mask holds no token);
-        visible: optional [B,N] (visibility-aware existence; with ``write_rule="geometric"`` the slots
-        a view contradicts instead, :func:`contradicted_slots`).
+        visible: optional [B,N] (visibility-aware existence and the visibility gate; with
+        ``write_rule="geometric"`` the slots a view contradicts instead, :func:`contradicted_slots`).
         Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B] and
         displacement [B,N,3] metres: the step d_k each slot would take at eta = 1, the proposal that
         ``losses.proposal_loss`` scores).
@@ -182,6 +186,10 @@ class MemoryWriter(nn.Module):
         h_obs = ops.soft_aggregate(match, q_obs)
         evidence = w * object_sizes_of_slots(memory)  # the object's matched mass (module docstring)
         eta = self.gate(h_obs, w, time_features, evidence) * valid
+        if self.mem.visibility_gate:  # no view observes the slot: no evidence of where it went (module docstring)
+            if visible is None:
+                raise ValueError("MemoryConfig.visibility_gate needs visible [B,N] (GaussianMemory passes visible_slots)")
+            eta = eta * visible
 
         if self.mem.displacement == "surface":
             token = torch.where(live.get("valid"), live.get("group"), torch.full_like(live.get("group"), -1))

@@ -170,6 +170,23 @@ def test_visibility_margin_decides_what_behind_the_surface_still_counts_as_seen(
     assert not (torch.isin(memory["object_id"], small_ids) & memory["valid"]).any()  # seen, unmatched: pruned
 
 
+def test_visibility_gate_moves_no_slot_a_view_cannot_observe():
+    # the covered box of the tests above: behind the big box's surface, so the gate may not move it
+    etas = {}
+    for gate in (False, True):
+        torch.manual_seed(0)
+        cfg = small_config(**{"memory.visibility_gate": gate})
+        modules = [GaussianEncoder(cfg.encoder, cfg.memory.feature_dim), ReadQueries(cfg), GaussianMemory(cfg)]
+        memory = run(modules, scene(boxes=((0.0, 0.0, 0.05, 0.05),)), empty_memory(cfg.memory.spec(), 1), 0, cfg)["next", "memory"]
+        hidden = memory["valid"] & (memory["mean"][..., 2] > 0.03) & (memory["mean"][..., :2].abs() < 0.05).all(-1)
+        etas[gate] = run(modules, scene(boxes=((0.0, 0.0, 0.3, 0.12),)), memory, 1, cfg)["uma", "eta"]
+        seen = memory["valid"] & ~hidden
+    assert hidden.any() and seen.any()
+    assert (etas[False][hidden] > 0).all() and (etas[True][hidden] == 0).all()
+    kept = etas[True] > 0  # the gate times the visibility test: either unchanged or 0
+    assert torch.equal(etas[True][kept], etas[False][kept]) and kept[seen].float().mean() > 0.5
+
+
 def test_cap_is_never_exceeded():
     torch.manual_seed(0)
     cfg = small_config(**{"memory.capacity": 64})
