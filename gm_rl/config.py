@@ -66,6 +66,8 @@ class MemoryConfig:
     carve_margin: float = 0.015  # metres, geometric: a view that sees a surface this far behind a slot, or one of
     #   another colour this close to it, contradicts the slot (modules.memory_writer.contradicted_slots)
     carve_decay: float = 0.25  # geometric: existence factor of a contradicted slot in a step (0.9 -> pruned in 2)
+    carve_learned: bool = False  # beyond the paper, learned write: after the existence update (iv) the slots a view
+    #   contradicts fade by carve_decay too (the geometric write's free-space carving: a moved body's stale copy goes)
     match_sigma: float | None = 0.1  # metres, init of UMA's learnable geometric matching prior (None: off)
     tcp_relative: bool = True  # tokens also encode their position relative to the TCP (last 7 proprio entries)
     label: bool = True  # carry ground-truth body labels for losses and metrics

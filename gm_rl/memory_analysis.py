@@ -444,26 +444,23 @@ def write_prunes(memory_module, td: TensorDictBase, memory: TensorDictBase) -> t
     """The slots of ``memory`` [B] that the write of ``memory_module`` (the ``GaussianMemory`` that just
     ran on ``td``) frees by its existence rule, recomputed from the functions the writer calls:
     [B, N] bool. Learned write: ``ops.update_existence`` of the match evidence (visibility-aware where
-    configured) below theta_e, none without soft existence; geometric write: the carved slots
-    (``contradicted_slots``) whose existence falls below theta_e."""
+    configured; none without soft existence), then with ``carve_learned`` the carving, below theta_e;
+    geometric write: the carved slots (``GaussianMemory.contradicted``) whose existence falls below theta_e."""
     from gm_rl.memory import ops
-    from gm_rl.modules.memory_writer import contradicted_slots, object_sizes_of_slots, visible_slots
+    from gm_rl.modules.memory_writer import carve, object_sizes_of_slots, visible_slots
 
     mem = memory_module.cfg.memory
     valid, existence = memory.get("valid"), memory.get("existence")
-    views = {k: td.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")}
-    if mem.write_rule == "geometric":
-        carved = contradicted_slots(memory.get("mean"), memory.get("color"), valid, *views.values(),
-                                    margin=mem.carve_margin, colour_tol=mem.novelty_colour)
-        existence = torch.where(carved, existence * mem.carve_decay, existence)
-    elif mem.soft_existence:
+    views = {k: td.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")}
+    if mem.write_rule != "geometric" and mem.soft_existence:
         evidence = ops.match_evidence(td.get(("uma", "match"))) * object_sizes_of_slots(memory)
         visible = None
         if mem.visibility_aware:
-            visible = visible_slots(memory.get("mean"), valid, views["depth"], views["intrinsics"], views["cam2world"],
-                                    margin=mem.visibility_margin)
+            visible = visible_slots(memory.get("mean"), valid, *views.values(), margin=mem.visibility_margin)
         existence = ops.update_existence(existence, evidence, memory_module.writer.gamma, visibility_mask=visible, valid=valid)
-    else:
+    if mem.write_rule == "geometric" or mem.carve_learned:
+        existence = carve(existence, memory_module.contradicted(td, memory), mem.carve_decay)
+    elif not mem.soft_existence:
         return torch.zeros_like(valid)
     return valid & (existence.detach() < mem.existence_threshold)
 

@@ -244,15 +244,19 @@ class GaussianMemory(TensorDictModuleBase):
         the ghost bank. tensordict [B] with ``live``, ``("objects","mask")`` and ``("obs","depth"|"rgb"|
         "intrinsics"|"cam2world")``; memory [B]; t, subtask, write [B] -> (new memory [B], the writer's stats).
         ``gm_rl.ghost_replay`` calls it to replay demonstrations without the read."""
+        new_memory, stats = self.writer.geometric_write(memory, tensordict.get("live"), tensordict.get(("objects", "mask")),
+                                                        t, subtask, write, self.contradicted(tensordict, memory))
+        return self._keep_ghosts(memory, new_memory, t), stats
+
+    def contradicted(self, tensordict: TensorDictBase, memory: TensorDictBase) -> torch.Tensor:
+        """The slots of ``memory`` [B] the views of ``tensordict`` contradict (:func:`contradicted_slots`
+        with the config's margin and colour tolerance): [B, N] bool."""
         mem = self.cfg.memory
-        contradicted = contradicted_slots(
+        return contradicted_slots(
             memory.get("mean"), memory.get("color"), memory.get("valid"),
             *(tensordict.get(("obs", k)) for k in ("depth", "rgb", "intrinsics", "cam2world")),
             margin=mem.carve_margin, colour_tol=mem.novelty_colour,
         )
-        new_memory, stats = self.writer.geometric_write(memory, tensordict.get("live"), tensordict.get(("objects", "mask")),
-                                                        t, subtask, write, contradicted)
-        return self._keep_ghosts(memory, new_memory, t), stats
 
     def _keep_ghosts(self, memory: TensorDictBase, new_memory: TensorDictBase, t: torch.Tensor) -> TensorDictBase:
         """What this write removed joins the ghost bank (``gm_rl.memory.ghosts``), where the memory has one."""
@@ -301,8 +305,10 @@ class GaussianMemory(TensorDictModuleBase):
                         memory.get("mean"), memory.get("valid"),
                         *(tensordict.get(("obs", k)) for k in ("depth", "intrinsics", "cam2world")), margin=mem.visibility_margin,
                     )
+                contradicted = self.contradicted(tensordict, memory) if mem.carve_learned else None
                 new_memory, stats = self.writer(
-                    memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible
+                    memory, out["match"], out["q_obs"], obs_mask, centroid, live, time_features, t, subtask, write, visible,
+                    contradicted,
                 )
                 new_memory = self._keep_ghosts(memory, new_memory, t)
         tensordict.set(("uma", "z_mem"), out["z_mem"])

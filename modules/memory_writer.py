@@ -36,6 +36,9 @@ lambda 4) it inserts a token the memory lacks and skips one it holds. The eviden
 the same size-normalised evidence, for the same reason: with raw w_k the gate of a fully matched Gaussian
 would depend on how many Gaussians its object has.
 
+With ``MemoryConfig.carve_learned`` (beyond the paper) the slots a view contradicts also fade after (iv),
+as the geometric write's do: the soft match keeps a moved body's stale copy alive with some other token's
+mass, while the views see the table through it.
 With ``MemoryConfig.visibility_gate`` (beyond the paper) eta_k is zero where no view can observe slot k
 (``visible_slots``): the soft match gives a hidden body's copies to some visible token all the same
 (the gripper's, which carries its own body away), and an update there drags what nobody saw move.
@@ -78,6 +81,11 @@ def _project(mean, depth, intrinsics, cam2world, pixels: bool = False):
     flat = (r.clamp(0, h - 1) * w + u.clamp(0, w - 1))
     observed = depth.reshape(b, v, -1).gather(2, flat)
     return (inside, z, observed, flat) if pixels else (inside, z, observed)
+
+
+def carve(existence: torch.Tensor, contradicted: torch.Tensor, decay: float) -> torch.Tensor:
+    """Free-space carving of existence: [B,N] times ``decay`` where ``contradicted`` [B,N] holds."""
+    return torch.where(contradicted, existence * decay, existence)
 
 
 def visible_slots(mean, valid, depth, intrinsics, cam2world, margin: float = 0.03) -> torch.Tensor:
@@ -166,6 +174,7 @@ class MemoryWriter(nn.Module):
         subtask: torch.Tensor,
         write: torch.Tensor,
         visible: torch.Tensor | None = None,
+        contradicted: torch.Tensor | None = None,
     ):
         """One write.
 
@@ -174,7 +183,8 @@ class MemoryWriter(nn.Module):
         time_features [B,N,2N_T]; t, subtask: int64 [B]; write: bool [B] (False: memory unchanged;
         also forced False where obs_mask holds no token);
         visible: optional [B,N] (visibility-aware existence and the visibility gate; with
-        ``write_rule="geometric"`` the slots a view contradicts instead, :func:`contradicted_slots`).
+        ``write_rule="geometric"`` the slots a view contradicts instead, :func:`contradicted_slots`);
+        contradicted: optional [B,N] (``MemoryConfig.carve_learned``: :func:`contradicted_slots`).
         Returns (new memory, stats dict with eta [B,N], p_new [B,N_o], inserted [B], pruned [B] and
         displacement [B,N,3] metres: the step d_k each slot would take at eta = 1, the proposal that
         ``losses.proposal_loss`` scores).
@@ -204,6 +214,10 @@ class MemoryWriter(nn.Module):
                 visibility_mask=visible if self.mem.visibility_aware else None, valid=valid,
             )
             updated.set("existence", existence)
+        if self.mem.carve_learned:
+            if contradicted is None:
+                raise ValueError("MemoryConfig.carve_learned needs contradicted [B,N] (GaussianMemory passes contradicted_slots)")
+            updated.set("existence", carve(updated.get("existence"), contradicted, self.mem.carve_decay))
         # without soft existence, prune only frees corrupted (non-finite) slots: existence is unchanged
         updated, pruned = ops.prune(updated, self.mem.existence_threshold)
 
@@ -248,7 +262,7 @@ class MemoryWriter(nn.Module):
             raise ValueError("MemoryConfig.write_rule='geometric' needs the views (GaussianMemory passes the contradicted slots)")
         existence = memory.get("existence")
         carved = memory.clone(False)
-        carved.set("existence", torch.where(contradicted, existence * mem.carve_decay, existence))
+        carved.set("existence", carve(existence, contradicted, mem.carve_decay))
         carved, pruned = ops.prune(carved, mem.existence_threshold)
         updated, inserted, p_new = self.insert_novel(carved, live, obs_mask, t, subtask)
         eta = torch.zeros_like(existence)

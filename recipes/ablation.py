@@ -123,7 +123,8 @@ CHAIN_TASKS: dict[str, list[str]] = {
 }
 # The learned write's fields: a variant changing them trains nothing different under the geometric write
 LEARNED_WRITE_FIELDS = ("memory.eta_mode", "memory.fixed_eta", "memory.soft_existence", "memory.visibility_aware",
-                        "memory.displacement", "memory.insert_score", "memory.visibility_gate")
+                        "memory.displacement", "memory.insert_score", "memory.visibility_gate",
+                        "memory.carve_learned")
 # what ends a task's episode early (evaluate.py's "failed early"), for the failure table's reader
 FAILURE_NOTE = ("Early: a failure condition of the task ended the episode (`GM-HiddenBin-v1`: the cube put in the "
                 "other bin, or a touch on the wrong lid, the guess a policy without memory makes; `GM-PutBack-v1`: a "

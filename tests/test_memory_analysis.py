@@ -280,6 +280,31 @@ def test_behaviour_figures_from_a_replay_with_frames(frozen_memory_policy, tmp_p
     assert all(os.path.getsize(p) > 1000 for p in out["paths"].values()) and out["render_steps"] == [0, 1, 2]
 
 
+def test_write_prunes_counts_the_carving_of_a_learned_write():
+    """``memory.carve_learned``: the sliding box's copies behind it fade where the views see the table
+    through them (soft existence off, so nothing else prunes); ``write_prunes`` recomputes what the
+    write pruned, the carving included."""
+    from gm_rl.policy import make_policy
+
+    pruned = {}
+    for carve in (False, True):
+        cfg = get_config("tiny").replace(**{"memory.capacity": 256, "encoder.live_gaussians": 128, "memory.fixed_eta": 0.0,
+                                            "memory.tcp_relative": False, "memory.soft_existence": False,
+                                            "memory.carve_learned": carve})
+        torch.manual_seed(0)
+        stream = ma.MemoryStream(make_policy(cfg, proprio_dim=25).eval(), seed=0)
+        checks = []
+
+        def observe(t, td, memory, committed):
+            checks.append((int(ma.write_prunes(stream.modules[-1], td, memory).sum()), int(td.get(("uma", "pruned")).sum())))
+            return {}
+
+        ma.replay_episode(stream, synthetic_episode(steps=6), observer=observe)
+        assert all(a == b for a, b in checks), checks
+        pruned[carve] = sum(a for a, _ in checks)
+    assert pruned[False] == 0 and pruned[True] > 0  # without soft existence only the carving prunes
+
+
 def test_memory_trace_follows_a_body_through_the_replay(frozen_memory_policy, tmp_path):
     """recipes/memory_trace.py's observer on the sliding box: the write's own prune count is what
     ``write_prunes`` recomputes, the count of the box's Gaussians is conserved step to step, and the
