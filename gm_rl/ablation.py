@@ -48,6 +48,10 @@ VARIANTS: dict[str, list[str]] = {
     # Gaussians the memory already holds (ops.token_coverage) instead of its matched attention mass, which is
     # about 1 for every token once the memory holds anything; L_insert of stage 3b weighs tokens by their Gaussians
     "learned_write_coverage": [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian"],
+    # and its existence also fades what a view contradicts, the geometric write's carving (session 42: the stale
+    # copy of a moved body goes, so the hidden cube's copies are not handed to the gripper's token)
+    "learned_write_carve": [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian",
+                            "--set", "memory.carve_learned=True"],
     "two_view": ["--cameras", "two_view"],
     **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
 }
@@ -71,6 +75,7 @@ LAYOUT: list[tuple[str | None, list[tuple[str, str]]]] = [
                                          ("full", "full (the budget's reference)")]),
     ("Learned vs geometric write", [("learned_write", "the paper's learned write stream"),
                                     ("learned_write_coverage", "learned write, coverage insertion score (beyond the paper)"),
+                                    ("learned_write_carve", "+ free-space carving of existence (beyond the paper)"),
                                     ("full", "full (the budget's reference)")]),
     ("View count", [("two_view", "2 views"), ("full", "3 views (full, default)")]),
     ("Memory capacity", [(f"capacity_{n}", f"{n} Gaussians" + (" (default)" if n == DEFAULT_CAPACITY else ""))

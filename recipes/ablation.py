@@ -12,8 +12,8 @@ Budget ``chain``: a cell is one ``recipes/chain.py`` run instead, the chain that
 targets, with the task's measured profile (``CHAIN_TASKS``; HiddenBin and PutBack only) and the
 variant's ``--set`` overrides after it. Its ``full`` is that profile, which already holds the
 decoupled readout and the geometric write: ``decoupled`` shares its run, and the paper's UMA
-(``unified``) and learned write (``learned_write``, and ``learned_write_coverage`` with the coverage
-insertion score; refused with PutBack's ghost bank) are rows of
+(``unified``) and learned write (``learned_write``; ``learned_write_coverage`` with the coverage
+insertion score, ``learned_write_carve`` with carving too; refused with PutBack's ghost bank) are rows of
 their own. A learned write gets its writer fitted alone (chain.py's stage 3b), and the eta ladder
 (``fixed_eta`` .. ``soft_existence``) runs on it; a gate passed through to the geometric write is
 refused (it would train the same policy again). ``token2d`` keeps the pointer over the frame's

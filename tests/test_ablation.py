@@ -24,10 +24,10 @@ def load_recipe():
 # ---- pure functions ---------------------------------------------------------------------------
 def test_variants_names_order_and_overrides():
     names = list(ab.VARIANTS)
-    assert names[:13] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
+    assert names[:14] == ["no_memory", "token2d", "token2d_merge", "fixed_eta", "learned_eta", "mlp_eta",
                           "soft_existence", "full", "decoupled", "unified", "learned_write", "learned_write_coverage",
-                          "two_view"]
-    assert names[13:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
+                          "learned_write_carve", "two_view"]
+    assert names[14:] == [f"capacity_{n}" for n in (128, 256, 512, 1024, 2048)]
     assert ab.VARIANTS["full"] == []
     assert ab.VARIANTS["two_view"] == ["--cameras", "two_view"]
     assert ab.VARIANTS["capacity_512"] == ["--set", "memory.capacity=512"]
@@ -457,6 +457,7 @@ def test_chain_budget_cells_are_chains_with_the_profile_and_share_identical_runs
     ("learned_write", "geometric"),  # PutBack's ghost bank is replayed through the geometric write
     ("fixed_eta", "geometric"),  # so is every rung of the eta ladder, which names the learned write
     ("learned_write_coverage", "geometric"),
+    ("learned_write_carve", "geometric"),
 ])
 def test_chain_budget_refuses_variants_it_cannot_run_before_training(tmp_path, variant, match):
     recipe = load_recipe()
