@@ -191,6 +191,28 @@ def summarise(results: list[dict]) -> list[dict]:
     return rows
 
 
+def paired_counts(a: list[bool], b: list[bool]) -> dict:
+    """Two variants' outcomes on the same evaluation episodes (the same seeds, in order): how many both
+    solved, only ``a``, only ``b``, neither. a, b: one bool per episode, of equal length."""
+    if len(a) != len(b):
+        raise ValueError(f"paired_counts: the two variants have {len(a)} and {len(b)} episodes; a pair needs the same "
+                         "evaluation episodes (the same seeds and count)")
+    pairs = list(zip(map(bool, a), map(bool, b)))
+    return dict(both=pairs.count((True, True)), only_a=pairs.count((True, False)),
+                only_b=pairs.count((False, True)), neither=pairs.count((False, False)))
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """McNemar's exact two-sided p-value: under "neither variant is better" each discordant episode
+    (solved by one of the two only) is a fair coin, so min(only_a, only_b) is Binomial(n, 1/2) with
+    n = only_a + only_b. 1.0 when no episode is discordant."""
+    if only_a < 0 or only_b < 0:
+        raise ValueError(f"mcnemar_exact: expected counts >= 0, got {only_a}, {only_b}")
+    n, k = only_a + only_b, min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2 ** n
+    return min(1.0, 2 * tail)
+
+
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     """The Wilson score interval (0..1) of a success rate from ``successes`` of ``n`` episodes
     (default z: 95%). Unlike the normal approximation it stays inside [0, 1] and is not empty

@@ -560,3 +560,47 @@ def test_smoke_grid_end_to_end(tmp_path):
     assert "Budget `smoke`" in table and "`no_memory`" in table and "`full`" in table
     recipe.main(argv, train_cell=train)
     assert len(calls) == 2  # finished: nothing recomputed
+
+
+# ---- paired episodes (recipes/paired_episodes.py) -----------------------------------------------
+def test_paired_counts_and_mcnemar():
+    assert ab.paired_counts([1, 1, 0, 0, 1], [1, 0, 1, 0, 0]) == dict(both=1, only_a=2, only_b=1, neither=1)
+    with pytest.raises(ValueError, match="same evaluation episodes"):
+        ab.paired_counts([True], [True, False])
+    assert ab.mcnemar_exact(0, 0) == 1.0 and ab.mcnemar_exact(3, 3) == 1.0
+    assert ab.mcnemar_exact(5, 1) == pytest.approx(2 * 7 / 64) and ab.mcnemar_exact(1, 5) == ab.mcnemar_exact(5, 1)
+    assert ab.mcnemar_exact(10, 0) == pytest.approx(2 / 1024)
+    with pytest.raises(ValueError, match=">= 0"):
+        ab.mcnemar_exact(-1, 2)
+
+
+def test_paired_episodes_reads_chain_and_bc_cells(tmp_path):
+    spec = importlib.util.spec_from_file_location("paired_episodes", Path(RECIPE).parent / "paired_episodes.py")
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    task = "GM-HiddenBin-v1"
+    a = [True] * 8 + [False] * 2
+    b = [True] * 5 + [False] * 5
+    # a chain cell: chain.json names the checkpoint, evaluate.py's file beside it holds the episodes
+    cell = tmp_path / ab.cell_run_name("full", task, 0)
+    ckpt = tmp_path / "runs" / "full_colour" / "checkpoint.pt"
+    ckpt.parent.mkdir(parents=True)
+    cell.mkdir()
+    overrides = ["policy.pointer_filter=0.8"]
+    (cell / "chain.json").write_text(json.dumps({"evals": [
+        {"num_subtasks": 3, "overrides": overrides, "memory": False, "checkpoint": "elsewhere/checkpoint.pt"},
+        {"num_subtasks": 3, "overrides": overrides, "memory": True, "checkpoint": str(ckpt)}]}))
+    recipe.default_out(str(ckpt), task, 3, overrides).write_text(json.dumps({"episodes": [{"success": s} for s in a]}))
+    # a bc_curriculum cell: its eval.json holds the episode list
+    other = tmp_path / ab.cell_run_name("no_memory", task, 0)
+    other.mkdir()
+    (other / "eval.json").write_text(json.dumps({f"{task}/3": {"success_rate": 0.5, "episodes": [{"success": s} for s in b]}}))
+    out = tmp_path / "pairs.md"
+    text = recipe.main(["full", "no_memory", "--tasks", task, "--horizons", "3,5", "--seeds", "0",
+                        "--out-dir", str(tmp_path), "--markdown", str(out)])
+    assert f"| {task} | 3 | 0 | 5 | 3 | 0 | 2 | +30 | 0.25 |" in text and out.read_text() == text
+    assert "full GM-HiddenBin-v1 k=5 s0" in text  # not evaluated there: named, left out
+    with pytest.raises(SystemExit, match="no cell pair"):
+        recipe.main(["full", "no_memory", "--seeds", "1", "--out-dir", str(tmp_path)])
+    with pytest.raises(KeyError, match="unknown ablation variant"):
+        recipe.main(["full", "no_such", "--out-dir", str(tmp_path)])
