@@ -58,11 +58,14 @@ def cell_episodes(run_dir, task: str, horizon: int) -> list[bool] | None:
     entry = (ab.read_eval(run_dir) or {}).get(ab.eval_key(task, horizon)) or {}
     if isinstance(entry.get("episodes"), list):
         return [bool(e["success"]) for e in entry["episodes"]]
-    for ev in (read_json(run_dir / "chain.json") or {}).get("evals", []):
-        if int(ev.get("num_subtasks", -1)) == int(horizon) and ev.get("memory", True):
-            record = read_json(default_out(ev["checkpoint"], task, horizon, ev.get("overrides", [])))
-            if record and isinstance(record.get("episodes"), list):
-                return [bool(e["success"]) for e in record["episodes"]]
+    evals = [ev for ev in (read_json(run_dir / "chain.json") or {}).get("evals", [])
+             if int(ev.get("num_subtasks", -1)) == int(horizon)]
+    # the policy as trained: its memory on where it has one (a chain may also evaluate it with the memory
+    # off), and a memory-free policy's only evaluation
+    for ev in sorted(evals, key=lambda ev: not ev.get("memory", True)):
+        record = read_json(default_out(ev["checkpoint"], task, horizon, ev.get("overrides", [])))
+        if record and isinstance(record.get("episodes"), list):
+            return [bool(e["success"]) for e in record["episodes"]]
     return None
 
 

@@ -587,10 +587,13 @@ def test_paired_episodes_reads_chain_and_bc_cells(tmp_path):
     ckpt.parent.mkdir(parents=True)
     cell.mkdir()
     overrides = ["policy.pointer_filter=0.8"]
-    (cell / "chain.json").write_text(json.dumps({"evals": [
-        {"num_subtasks": 3, "overrides": overrides, "memory": False, "checkpoint": "elsewhere/checkpoint.pt"},
+    off = tmp_path / "runs" / "full_off" / "checkpoint.pt"
+    off.parent.mkdir(parents=True)
+    (cell / "chain.json").write_text(json.dumps({"evals": [  # the memory-off evaluation is not the variant's
+        {"num_subtasks": 3, "overrides": overrides, "memory": False, "checkpoint": str(off)},
         {"num_subtasks": 3, "overrides": overrides, "memory": True, "checkpoint": str(ckpt)}]}))
     recipe.default_out(str(ckpt), task, 3, overrides).write_text(json.dumps({"episodes": [{"success": s} for s in a]}))
+    recipe.default_out(str(off), task, 3, overrides).write_text(json.dumps({"episodes": [{"success": False}] * 10}))
     # a bc_curriculum cell: its eval.json holds the episode list
     other = tmp_path / ab.cell_run_name("no_memory", task, 0)
     other.mkdir()
@@ -600,6 +603,10 @@ def test_paired_episodes_reads_chain_and_bc_cells(tmp_path):
                         "--out-dir", str(tmp_path), "--markdown", str(out)])
     assert f"| {task} | 3 | 0 | 5 | 3 | 0 | 2 | +30 | 0.25 |" in text and out.read_text() == text
     assert "full GM-HiddenBin-v1 k=5 s0" in text  # not evaluated there: named, left out
+    # a memory-free policy's chain evaluates it with the memory off only: that is its evaluation
+    (cell / "chain.json").write_text(json.dumps({"evals": [
+        {"num_subtasks": 3, "overrides": overrides, "memory": False, "checkpoint": str(off)}]}))
+    assert recipe.cell_episodes(cell, task, 3) == [False] * 10
     with pytest.raises(SystemExit, match="no cell pair"):
         recipe.main(["full", "no_memory", "--seeds", "1", "--out-dir", str(tmp_path)])
     with pytest.raises(KeyError, match="unknown ablation variant"):
