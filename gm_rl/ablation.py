@@ -22,6 +22,7 @@ CAPACITIES = (128, 256, 512, 1024, 2048)
 DEFAULT_CAPACITY = 1024
 
 LEARNED = ["--set", "memory.write_rule=learned"]
+COVERAGE = [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian"]
 TOKEN2D = ["--set", "policy.memory_type=token2d", "--set", "policy.pointer_goal_memory=False",
            "--set", "policy.lambda_goal_memory_colour=0.0"]
 VARIANTS: dict[str, list[str]] = {
@@ -47,11 +48,10 @@ VARIANTS: dict[str, list[str]] = {
     # beyond the paper (session 41's probe s41_scw): the insertion scores a token by the share of its live
     # Gaussians the memory already holds (ops.token_coverage) instead of its matched attention mass, which is
     # about 1 for every token once the memory holds anything; L_insert of stage 3b weighs tokens by their Gaussians
-    "learned_write_coverage": [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian"],
+    "learned_write_coverage": COVERAGE,
     # and its existence also fades what a view contradicts, the geometric write's carving (session 42: the stale
     # copy of a moved body goes, so the hidden cube's copies are not handed to the gripper's token)
-    "learned_write_carve": [*LEARNED, "--set", "memory.insert_score=coverage", "--set", "policy.insert_weight=gaussian",
-                            "--set", "memory.carve_learned=True"],
+    "learned_write_carve": [*COVERAGE, "--set", "memory.carve_learned=True"],
     "two_view": ["--cameras", "two_view"],
     **{f"capacity_{n}": ["--set", f"memory.capacity={n}"] for n in CAPACITIES},
 }
@@ -128,13 +128,17 @@ def cells(variants, tasks, horizons, seeds) -> list[dict]:
     return out
 
 
-def read_eval(run_dir) -> dict | None:
-    """A run's ``eval.json`` (None when missing or unreadable, e.g. half-written)."""
-    path = Path(run_dir) / "eval.json"
+def read_json(path) -> dict | None:
+    """A JSON file's content (None when missing or unreadable, e.g. half-written)."""
     try:
-        return json.loads(path.read_text())
+        return json.loads(Path(path).read_text())
     except (OSError, ValueError):
         return None
+
+
+def read_eval(run_dir) -> dict | None:
+    """A run's ``eval.json`` (None when missing or unreadable)."""
+    return read_json(Path(run_dir) / "eval.json")
 
 
 def cell_done(run_dir, keys) -> bool:

@@ -18,7 +18,6 @@ evaluated checkpoint, with the evaluation's overrides. Nothing here imports torc
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -44,13 +43,6 @@ def parse_args(argv=None):
     return args
 
 
-def read_json(path) -> dict | None:
-    try:
-        return json.loads(Path(path).read_text())
-    except (OSError, ValueError):
-        return None
-
-
 def cell_episodes(run_dir, task: str, horizon: int) -> list[bool] | None:
     """One success flag per evaluation episode of the cell in ``run_dir`` at ``horizon`` sub-tasks, in
     seed order (None: not evaluated there, or the records are gone)."""
@@ -58,12 +50,12 @@ def cell_episodes(run_dir, task: str, horizon: int) -> list[bool] | None:
     entry = (ab.read_eval(run_dir) or {}).get(ab.eval_key(task, horizon)) or {}
     if isinstance(entry.get("episodes"), list):
         return [bool(e["success"]) for e in entry["episodes"]]
-    evals = [ev for ev in (read_json(run_dir / "chain.json") or {}).get("evals", [])
+    evals = [ev for ev in (ab.read_json(run_dir / "chain.json") or {}).get("evals", [])
              if int(ev.get("num_subtasks", -1)) == int(horizon)]
     # the policy as trained: its memory on where it has one (a chain may also evaluate it with the memory
     # off), and a memory-free policy's only evaluation
     for ev in sorted(evals, key=lambda ev: not ev.get("memory", True)):
-        record = read_json(default_out(ev["checkpoint"], task, horizon, ev.get("overrides", [])))
+        record = ab.read_json(default_out(ev["checkpoint"], task, horizon, ev.get("overrides", [])))
         if record and isinstance(record.get("episodes"), list):
             return [bool(e["success"]) for e in record["episodes"]]
     return None
