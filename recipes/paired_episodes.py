@@ -87,7 +87,7 @@ def markdown(args, rows: list[dict], missing: list[str]) -> str:
     a, b = f"`{args.a}`", f"`{args.b}`"
     lines = [f"Paired evaluation episodes (the same seeds): {a} (A) against {b} (B); success in episodes; "
              "p: McNemar's exact two-sided test on the discordant episodes.", "",
-             f"| task | k | seed | both | only A | only B | neither | A - B (points) | p |", "|---|---|---|---|---|---|---|---|---|"]
+             "| task | k | seed | both | only A | only B | neither | A - B (points) | p |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         n = r["both"] + r["only_a"] + r["only_b"] + r["neither"]
         delta = 100 * (r["only_a"] - r["only_b"]) / n if n else 0.0
